@@ -101,14 +101,6 @@ def _loopback(host: str) -> str:
     return host
 
 
-def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "sim-cell", help="run a simulated cell (controller emulator + camera stream) on loopback",
-        description=__doc__.split("\n\n")[0])
-    add_arguments(p)
-    p.set_defaults(func=run)
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("kind", choices=sorted(EMULATORS), help="which controller to emulate")
     p.add_argument("--scene", help="scene file (default: the bundled default scene)")

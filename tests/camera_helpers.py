@@ -48,13 +48,13 @@ def square_left_edge(image: np.ndarray, y: int, side: int) -> float:
     return (i - 1) + (a - mid) / (a - b)
 
 
-def run_cli(monkeypatch, argv, modules=("wocfd.cameras_command", "wocfd.snapshot_command")):
-    """``wocfd.cli.main(argv)`` with only the camera subcommands registered, so these tests do
+def run_cli(monkeypatch, argv, modules=("wocfd.cli.cameras", "wocfd.cli.snapshot")):
+    """``wocfd.cli.main.main(argv)`` with only the camera subcommands registered, so these tests do
     not depend on other subcommand modules importing."""
-    import wocfd.cli
+    from wocfd.cli import main
 
-    monkeypatch.setattr(wocfd.cli, "SUBCOMMAND_MODULES", list(modules))
-    return wocfd.cli.main(list(argv))
+    monkeypatch.setattr(main, "SUBCOMMAND_MODULES", list(modules))
+    return main.main(list(argv))
 
 
 def threads_left(prefixes: tuple[str, ...], within_s: float) -> list[str]:

@@ -545,7 +545,7 @@ def test_v4l2_ioctl_numbers_match_the_kernel_headers():
 
 
 def test_cameras_is_registered_in_the_cli():
-    import wocfd.cli
+    from wocfd.cli import main
 
-    assert "wocfd.cameras_command" in wocfd.cli.SUBCOMMAND_MODULES
-    assert "wocfd.snapshot_command" in wocfd.cli.SUBCOMMAND_MODULES
+    assert "wocfd.cli.cameras" in main.SUBCOMMAND_MODULES
+    assert "wocfd.cli.snapshot" in main.SUBCOMMAND_MODULES

@@ -236,7 +236,7 @@ def test_watchdog_interval_is_half_of_watchdog_usec_for_this_process():
 
 def test_log_lines_carry_journal_priorities_under_systemd(monkeypatch, capsys):
     import logging
-    from wocfd.daemon_command import setup_logging
+    from wocfd.logs import setup_logging
     root = logging.getLogger()
     saved = root.handlers[:], root.level
     try:

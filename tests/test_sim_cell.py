@@ -22,9 +22,9 @@ SimCell = cell.SimCellProcess
 
 
 def test_sim_cell_is_a_cli_subcommand():
-    from wocfd import cli
+    from wocfd.cli import main
 
-    assert "wocfd.sim.cell" in cli.SUBCOMMAND_MODULES
+    assert "wocfd.cli.sim_cell" in main.SUBCOMMAND_MODULES
     assert set(cell.EMULATORS) == {"ur", "modbus", "itri7a6"}
 
 

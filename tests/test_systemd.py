@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from wocfd.cli import build_parser
+from wocfd.cli.main import build_parser
 from wocfd.config import DEFAULT_PATH, DEFAULT_STATE_DIR
 from cli_helpers import installed_wocfd
 

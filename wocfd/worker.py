@@ -31,6 +31,7 @@ from typing import Any
 from . import __version__, geometry
 from .config import Config
 from .errors import CalibrationAborted, CommandError, StoreError, WocfdError
+from .logs import setup_logging
 from .store import Store, camera_identity
 
 log = logging.getLogger("wocfd.worker")
@@ -420,7 +421,6 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     kind, body = conn.recv()
     assert kind == "init", kind
-    from .daemon_command import setup_logging
     setup_logging(body["log_level"])
     worker = DeviceWorker(body["config"], conn)
     log.debug("device worker %s up", __version__)

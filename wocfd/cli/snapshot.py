@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError, VisionError
-from .plugins import CAMERA_GROUP, Camera, create_plugin
+from ..errors import ConfigError, VisionError
+from ..plugins import CAMERA_GROUP, Camera, create_plugin
 
 #: colour of the source line in the annotated image (BGR)
 TEXT_COLOUR = (0, 255, 255)
@@ -82,28 +82,9 @@ def camera_from_config(path: str) -> Camera:
 
     :raises ConfigError: naming file, key and reason
     """
-    try:
-        from .config import load_config
-    except ImportError:     # the daemon's config loader not merged yet: read the camera block
-        return _camera_block_only(path)
+    from ..config import load_config
+
     return load_config(path).build_camera()
-
-
-def _camera_block_only(path: str) -> Camera:
-    import yaml
-
-    try:
-        with open(path, encoding="utf-8") as fh:
-            mapping = yaml.safe_load(fh)
-    except OSError as err:
-        raise ConfigError(path, "(file)", f"cannot read: {err.strerror}") from err
-    except yaml.YAMLError as err:
-        raise ConfigError(path, "(file)", f"not valid YAML: {err}") from err
-    block = mapping.get("camera") if isinstance(mapping, dict) else None
-    if not isinstance(block, dict):
-        raise ConfigError(path, "camera", "missing: a mapping naming the camera plugin "
-                          "(driver: v4l2, stream, replay or sim) and its options")
-    return create_plugin(CAMERA_GROUP, block, file=path, key="camera")
 
 
 # --- detection and drawing ---------------------------------------------------------------------
@@ -116,7 +97,7 @@ def image_centre(image: np.ndarray) -> tuple[float, float]:
 
 def detect(image: np.ndarray) -> tuple[Any | None, str | None]:
     """``(detection, None)`` or ``(None, why not)``."""
-    from . import vision
+    from .. import vision
     try:
         return vision.find_cusp(image), None
     except VisionError as err:
@@ -137,7 +118,7 @@ def annotate(image: np.ndarray, detection: Any | None, source: str) -> np.ndarra
     and the source's name in the top-left corner."""
     import cv2
 
-    from . import vision
+    from .. import vision
 
     canvas = vision.draw_detection(image, detection, target_px=image_centre(image))
     for colour, thickness in (((0, 0, 0), 3), (TEXT_COLOUR, 1)):
@@ -153,7 +134,7 @@ def write_png(path: str, image: np.ndarray) -> None:
     """
     import cv2
 
-    from .store import atomic_write
+    from ..store import atomic_write
 
     ok, data = cv2.imencode(".png", image)
     if not ok:

@@ -1,6 +1,6 @@
 """The ``wocfd`` command line.
 
-Each subcommand lives in its own module with ``register(subparsers)``, which adds its parser and
+Each subcommand lives in its own module of ``wocfd.cli`` with ``register(subparsers)``, which adds its parser and
 sets ``func`` to a callable taking the parsed arguments and returning the exit code.
 """
 
@@ -11,17 +11,17 @@ import importlib
 import logging
 import sys
 
-from . import __version__
-from .errors import WocfdError
+from .. import __version__
+from ..errors import WocfdError
 
 #: modules providing subcommands, in the order ``wocfd --help`` lists them
 SUBCOMMAND_MODULES = [
-    "wocfd.calibration.command",
-    "wocfd.calibration.bench",
-    "wocfd.cameras_command",
-    "wocfd.snapshot_command",
-    "wocfd.sim.cell",
-    "wocfd.daemon_command",
+    "wocfd.cli.calibrate",
+    "wocfd.cli.bench",
+    "wocfd.cli.cameras",
+    "wocfd.cli.snapshot",
+    "wocfd.cli.sim_cell",
+    "wocfd.cli.serve",
 ]
 
 

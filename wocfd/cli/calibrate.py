@@ -15,9 +15,9 @@ from typing import Any
 import numpy as np
 
 from .. import geometry
+from ..calibration.engine import calibrate
+from ..calibration.model import CalibrationParams, CalibrationResult
 from ..errors import CalibrationError, ConfigError
-from .engine import calibrate
-from .model import CalibrationParams, CalibrationResult
 
 
 def register(subparsers) -> None:

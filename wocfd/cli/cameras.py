@@ -24,7 +24,7 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from .drivers.v4l2_devices import describe_device, list_devices
+    from ..drivers.v4l2_devices import describe_device, list_devices
 
     devices = list_devices(args.sysfs_root, args.dev_root)
     if args.json:

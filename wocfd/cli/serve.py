@@ -6,15 +6,15 @@ import argparse
 import asyncio
 import dataclasses
 import logging
-import os
 import shutil
 import signal
 import sys
 import tempfile
 from pathlib import Path
 
-from .config import DEFAULT_PATH, Config, check_config, load_config
-from .errors import ConfigError, StoreError
+from ..config import DEFAULT_PATH, Config, check_config, load_config
+from ..errors import ConfigError, StoreError
+from ..logs import setup_logging
 
 log = logging.getLogger("wocfd.serve")
 
@@ -65,38 +65,10 @@ def run_check_config(args: argparse.Namespace) -> int:
     return 0
 
 
-class _JournalFormatter(logging.Formatter):
-    """``<N>`` syslog priority prefixes for journald; own timestamps only off the journal."""
-
-    PRIORITIES = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3,
-                  logging.CRITICAL: 2}
-
-    def __init__(self, journal: bool):
-        super().__init__("%(name)s: %(message)s" if journal else
-                         "%(asctime)s %(levelname)s %(name)s: %(message)s")
-        self.journal = journal
-
-    def format(self, record: logging.LogRecord) -> str:
-        text = super().format(record).replace("\n", " | ")  # one line per event
-        if self.journal:
-            return f"<{self.PRIORITIES.get(record.levelno, 6)}>{text}"
-        return text
-
-
-def setup_logging(level: str) -> None:
-    root = logging.getLogger()
-    for handler in list(root.handlers):
-        root.removeHandler(handler)
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(_JournalFormatter(bool(os.environ.get("JOURNAL_STREAM"))))
-    root.addHandler(handler)
-    root.setLevel(level.upper())
-
-
 def sim_config(scene_path: str | None, state_dir: Path) -> Config:
     """A config for a simulated cell: robot and camera are the sim plugins on one world made
     from the scene (in the device worker); the scene's work object is work object 1."""
-    from .sim.scene import default_scene, load_scene
+    from ..sim.scene import default_scene, load_scene
     scene = load_scene(scene_path) if scene_path else default_scene()
     block = {"driver": "sim", "world": "serve"}
     if scene_path:
@@ -150,7 +122,7 @@ def run_serve(args: argparse.Namespace) -> int:
             return 2
         if cli_level is None:
             logging.getLogger().setLevel(config.log_level.upper())
-        from .daemon import Daemon
+        from ..daemon import Daemon
         daemon = Daemon(config, config_path=config_path, cli_log_level=cli_level,
                         overrides=overrides)
         return asyncio.run(daemon.run())

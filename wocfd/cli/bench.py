@@ -35,12 +35,12 @@ def register(subparsers) -> None:
 def run_one(seed: int, method: str) -> dict:
     """One calibration of random scene ``seed``; a dict of numbers (``ok`` False on failure)."""
     from .. import geometry
+    from ..calibration.engine import calibrate
+    from ..calibration.model import CalibrationParams
     from ..errors import CalibrationError
     from ..sim import random_scenes
     from ..sim.plugins import SimCamera, SimRobot
     from ..sim.world import create_world, drop_world
-    from .engine import calibrate
-    from .model import CalibrationParams
 
     scene = random_scenes.random_scene(seed)
     name = f"bench-{seed}-{method}"
