@@ -3,16 +3,18 @@ test_daemon.py, as a subprocess with the real engine and the simulator)."""
 
 import asyncio
 import math
+import re
 import socket
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from urscript import socket_read_ascii_float
 from wocfd import geometry
-from wocfd.errors import CommandError, StoreError
-from wocfd.server import (CODES, CommandProcessor, CommandServer, JobView, LineSplitter,
+from wocfd.errors import CommandError, ErrorCode, StoreError
+from wocfd.server import (CommandProcessor, CommandServer, JobView, LineSplitter,
                           Rejected, Status, fixed, parse_request, peer_allowed, pose_tuple,
                           quote)
 
@@ -86,7 +88,7 @@ def test_parse_request(line, verb, args):
 def test_an_empty_field_is_an_invalid_argument():
     with pytest.raises(CommandError) as err:
         parse_request(b"CAL,,1")
-    assert err.value.code == "03"
+    assert err.value.code is ErrorCode.INVALID_ARGUMENT
 
 
 def test_fixed_point_numbers():
@@ -219,6 +221,22 @@ def test_replies(line, reply):
     assert ask(ScriptedBackend(), line) == reply
 
 
+def test_the_error_codes_are_the_documented_table():
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+    rows = dict(re.findall(r"^\| (\d\d) \| ([^|]+?) \|", doc, re.MULTILINE))
+    assert sorted(rows) == [code.value for code in ErrorCode]
+    for code in ErrorCode:  # the table may explain more in brackets or after a colon
+        assert re.sub(r" \([^)]*\)", "", rows[code.value]).startswith(code.text), code
+
+
+def test_an_error_code_is_its_two_digits_on_the_wire():
+    code = ErrorCode.CALIBRATION_FAILED
+    assert (code, str(code), f"{code}", ",".join(["ER", code])) == ("07",) * 3 + ("ER,07",)
+    assert ErrorCode("07") is code and CommandError("07", "x").code is code
+    with pytest.raises(ValueError):
+        CommandError("14", "no such code")
+
+
 def test_rejected_input_gets_code_11():
     assert ask(ScriptedBackend(), Rejected("line too long", b"x", -1)) == "ER,?,11,line too long"
 
@@ -226,7 +244,7 @@ def test_rejected_input_gets_code_11():
 @pytest.mark.parametrize("status, reply", [
     (Status("BUSY", "CAL", 1, 45, "POINTS"), "OK,STATUS,BUSY,CAL,1,45,POINTS"),
     (Status("DONE", "CAL", 1), "OK,STATUS,DONE,CAL,1"),
-    (Status("ERROR", "VERIFY", 2, code="07"), "OK,STATUS,ERROR,VERIFY,2,07"),
+    (Status("ERROR", "VERIFY", 2, code=ErrorCode.CALIBRATION_FAILED), "OK,STATUS,ERROR,VERIFY,2,07"),
     (Status("NOTREADY", missing=("robot", "camera")), "OK,STATUS,NOTREADY,robot+camera"),
 ])
 def test_status_replies(status, reply):
@@ -244,7 +262,7 @@ def test_cal_starts_a_job_and_answers_at_once():
 
 def test_refusals_carry_the_backends_code():
     backend = ScriptedBackend()
-    backend.refuse = ("04", "busy: CAL of work object 1")
+    backend.refuse = (ErrorCode.BUSY, "busy: CAL of work object 1")
     assert ask(backend, b"CAL,1") == "ER,CAL,04,busy: CAL of work object 1"
     assert ask(backend, b"CALW,1,10") == "ER,CALW,04,busy: CAL of work object 1"
 
@@ -260,7 +278,8 @@ def test_calw_waits_for_the_job():
         assert await ok_task == "OK,CALW,1"
         fail_task = asyncio.create_task(proc.handle(b"CALW,1,30,FULL"))
         await asyncio.sleep(0.01)
-        backend.job.code, backend.job.message = "07", "POINTS: feature lost, in view 2"
+        backend.job.code = ErrorCode.CALIBRATION_FAILED
+        backend.job.message = "POINTS: feature lost, in view 2"
         backend.job.done.set()
         assert await fail_task == "ER,CALW,07,POINTS: feature lost; in view 2"
     run(scenario())
@@ -308,9 +327,9 @@ def test_rejections_are_logged_with_the_input_quoted(caplog):
 
 def test_every_reply_fits_an_abb_string():
     backend = ScriptedBackend()
-    backend.refuse = ("05", "robot: " + "connection refused " * 10)
+    backend.refuse = (ErrorCode.NOT_READY, "robot: " + "connection refused " * 10)
     assert len(ask(backend, b"CAL,1")) < 80
-    assert all(len(f"ER,CALW,{code},{text}") < 80 for code, text in CODES.items())
+    assert all(len(f"ER,CALW,{code},{code.text}") < 80 for code in ErrorCode)
 
 
 # --- the listener ----------------------------------------------------------------------------

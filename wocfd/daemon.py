@@ -25,8 +25,8 @@ from multiprocessing.connection import Connection
 
 from . import __version__
 from .config import Config, check_config, load_config
-from .errors import CommandError, ConfigError
-from .server import CODES, CommandProcessor, CommandServer, JobView, Status
+from .errors import CommandError, ConfigError, ErrorCode
+from .server import CommandProcessor, CommandServer, JobView, Status
 from .store import Store, StoredResult, camera_identity
 
 log = logging.getLogger(__name__)
@@ -231,29 +231,33 @@ class Daemon:
 
     def start_job(self, verb: str, wobj: int, *, full: bool) -> Job:
         if self._stopping:
-            raise CommandError("05", "shutting down")
+            raise CommandError(ErrorCode.NOT_READY, "shutting down")
         if self._job is not None:
-            raise CommandError("04", f"busy: {self._job.verb} of work object {self._job.wobj}")
+            raise CommandError(ErrorCode.BUSY,
+                               f"busy: {self._job.verb} of work object {self._job.wobj}")
         missing = self.missing()
         if missing or self.worker is None or not self.worker.alive:
             # the reasons are long (paths, addresses): the log and STATUS= have them
-            raise CommandError("05", f"{'+'.join(missing or ('robot', 'camera'))} not ready")
+            raise CommandError(ErrorCode.NOT_READY,
+                               f"{'+'.join(missing or ('robot', 'camera'))} not ready")
         config = self.config
         stored = None
         if verb == "VERIFY":
             stored = self.store.current(wobj)
             if stored is None:
-                raise CommandError("06", f"no result for work object {wobj} to verify")
+                raise CommandError(ErrorCode.NO_RESULT,
+                                   f"no result for work object {wobj} to verify")
             identity = camera_identity(dict(config.robot), dict(config.camera))
             if self.store.camera_calibration(identity) is None:
-                raise CommandError("06", "no camera calibration cached; run CAL first")
+                raise CommandError(ErrorCode.NO_RESULT,
+                                   "no camera calibration cached; run CAL first")
         job = Job(verb=verb, wobj=wobj, full=full, run_id=self.store.new_run_id(verb, wobj))
         sent = self.worker.send("job", {
             "run_id": job.run_id, "verb": verb, "wobj": wobj, "full": full, "config": config,
             "stored_base_T_wobj": None if stored is None else stored.base_T_wobj,
             "stored_run_id": "" if stored is None else stored.run_id})
         if not sent:
-            raise CommandError("05", "device worker not running")
+            raise CommandError(ErrorCode.NOT_READY, "device worker not running")
         self._job = job
         log.info("%s work object %d started (run %s%s)", verb, wobj, job.run_id,
                  ", full recalibration" if full else "")
@@ -300,7 +304,7 @@ class Daemon:
             log.info("%s work object %d finished", job.verb, job.wobj)
         else:
             log.error("%s of work object %d failed (%s %s): %s", job.verb, job.wobj, job.code,
-                      CODES.get(job.code, ""), job.message)
+                      job.code.text, job.message)
         if self._restart_worker and self.worker is not None:
             self.worker.send("shutdown", None)  # the supervisor starts the new one
         self._update_status()
@@ -323,7 +327,8 @@ class Daemon:
                 code = await worker.exited
             job = self._job
             if job is not None:  # it died under a run: say so, on the port and in the record
-                job.code, job.message = "99", f"device worker exited ({code}) during the run"
+                job.code = ErrorCode.INTERNAL
+                job.message = f"device worker exited ({code}) during the run"
                 self.store.mark_interrupted(job.run_id, job.message)
                 self._job_finished(job)
             self.robot_error = self.camera_error = "device worker not running"

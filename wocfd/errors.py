@@ -24,16 +24,51 @@
      +-- StoreError                          an unreadable or foreign file in the state directory
      +-- CommandError                        a command-port request refused (carries its code)
 
-Every error may carry ``code``: the two-digit error code the command port puts in an ``ER`` reply.
+Every error carries ``code``: the :class:`ErrorCode` the command port puts in an ``ER`` reply.
 """
 
 from __future__ import annotations
+
+import enum
+
+
+class ErrorCode(str, enum.Enum):
+    """The command port's error codes (docs/protocol.md), each with its text. A member is the
+    two-digit string itself (``ErrorCode.BUSY == "04"``, ``str()`` and ``format()`` give "04"),
+    so it goes onto the wire, into JSON and through the worker pipe unchanged."""
+
+    UNKNOWN_COMMAND = "01", "unknown command"
+    WRONG_ARGUMENT_COUNT = "02", "wrong argument count"
+    INVALID_ARGUMENT = "03", "invalid argument"
+    BUSY = "04", "busy"
+    NOT_READY = "05", "not ready"
+    NO_RESULT = "06", "no result"
+    CALIBRATION_FAILED = "07", "calibration failed"
+    CAMERA_ERROR = "08", "camera error"
+    ROBOT_ERROR = "09", "robot error"
+    TIMEOUT = "10", "timeout"
+    BAD_LINE = "11", "line too long or not ASCII"
+    ABORTED = "12", "aborted"
+    STORE_UNREADABLE = "13", "stored data unreadable"
+    INTERNAL = "99", "internal error"
+
+    def __new__(cls, code: str, text: str):
+        member = str.__new__(cls, code)
+        member._value_ = code
+        member.text = text
+        return member
+
+    def __str__(self) -> str:
+        return self.value
+
+    def __format__(self, spec: str) -> str:
+        return format(self.value, spec)
 
 
 class WocfdError(Exception):
     """Base of every error wocfd raises on purpose."""
 
-    code = "99"
+    code: ErrorCode = ErrorCode.INTERNAL
 
 
 class ConfigError(WocfdError, ValueError):
@@ -42,7 +77,7 @@ class ConfigError(WocfdError, ValueError):
     The message always names the file, the key (dotted path) and the reason.
     """
 
-    code = "03"
+    code = ErrorCode.INVALID_ARGUMENT
 
     def __init__(self, file: str, key: str, reason: str):
         self.file = file
@@ -52,72 +87,72 @@ class ConfigError(WocfdError, ValueError):
 
 
 class DriverNotFoundError(WocfdError, LookupError):
-    code = "05"
+    code = ErrorCode.NOT_READY
 
 
 class DriverUnavailableError(WocfdError):
-    code = "05"
+    code = ErrorCode.NOT_READY
 
 
 class DriverInitializationError(WocfdError):
-    code = "05"
+    code = ErrorCode.NOT_READY
 
 
 class DriverOperationError(WocfdError):
-    code = "09"
+    code = ErrorCode.ROBOT_ERROR
 
 
 class DriverTimeoutError(DriverOperationError, TimeoutError):
-    code = "10"
+    code = ErrorCode.TIMEOUT
 
 
 class ConnectionLostError(DriverOperationError, ConnectionError):
-    code = "09"
+    code = ErrorCode.ROBOT_ERROR
 
 
 class RobotFaultError(DriverOperationError):
-    code = "09"
+    code = ErrorCode.ROBOT_ERROR
 
 
 class StaleStateError(DriverOperationError):
-    code = "09"
+    code = ErrorCode.ROBOT_ERROR
 
 
 class UnreachableError(DriverOperationError):
-    code = "09"
+    code = ErrorCode.ROBOT_ERROR
 
 
 class ProtocolError(DriverOperationError):
     """The controller answered with an error (a Modbus exception, an error token) or with a reply
     the driver cannot parse; usually a register map or command table that does not match."""
 
-    code = "09"
+    code = ErrorCode.ROBOT_ERROR
 
 
 class CameraError(DriverOperationError):
-    code = "08"
+    code = ErrorCode.CAMERA_ERROR
 
 
 class CameraTimeoutError(CameraError, TimeoutError):
     """No frame exposed after the asked time arrived before the deadline."""
 
-    code = "10"
+    code = ErrorCode.TIMEOUT
 
 
 class LimitViolation(WocfdError):
     """The safety gate refused a motion before anything reached the driver."""
 
-    code = "09"
+    code = ErrorCode.ROBOT_ERROR
 
 
 class VisionError(WocfdError):
-    code = "08"
+    code = ErrorCode.CAMERA_ERROR
 
 
 class CalibrationError(WocfdError):
     """A calibration step failed; ``step`` names it."""
 
-    code = "07"
+    code = ErrorCode.CALIBRATION_FAILED
 
     def __init__(self, step: str, reason: str):
         self.step = step
@@ -126,21 +161,24 @@ class CalibrationError(WocfdError):
 
 
 class CalibrationAborted(CalibrationError):
-    code = "12"
+    code = ErrorCode.ABORTED
 
 
 class TransitionNotAllowed(WocfdError):
-    code = "99"
+    code = ErrorCode.INTERNAL
 
 
 class StoreError(WocfdError):
-    code = "13"
+    code = ErrorCode.STORE_UNREADABLE
 
 
 class CommandError(WocfdError):
-    """A command-port request that cannot be carried out; ``code`` goes into the ER reply."""
+    """A command-port request that cannot be carried out; ``code`` goes into the ER reply.
 
-    def __init__(self, code: str, text: str):
-        self.code = code
+    :raises ValueError: ``code`` is not one of :class:`ErrorCode`
+    """
+
+    def __init__(self, code: ErrorCode | str, text: str):
+        self.code = ErrorCode(code)
         self.text = text
-        super().__init__(f"{code}: {text}")
+        super().__init__(f"{self.code}: {text}")

@@ -23,31 +23,13 @@ from typing import Protocol
 import numpy as np
 
 from . import PROTOCOL_VERSION, __version__, geometry
-from .errors import CommandError, StoreError
+from .errors import CommandError, ErrorCode, StoreError
 
 log = logging.getLogger(__name__)
 
 MAX_LINE = 256
 TERMINATOR_BYTES = b"\r\n\0"
 VERBS = ("PING", "STATUS", "CAL", "CALW", "RESULT", "POSE", "VERIFY", "ABORT", "HELP")
-
-#: the fixed error codes (docs/protocol.md)
-CODES = {
-    "01": "unknown command",
-    "02": "wrong argument count",
-    "03": "invalid argument",
-    "04": "busy",
-    "05": "not ready",
-    "06": "no result",
-    "07": "calibration failed",
-    "08": "camera error",
-    "09": "robot error",
-    "10": "timeout",
-    "11": "line too long or not ASCII",
-    "12": "aborted",
-    "13": "stored data unreadable",
-    "99": "internal error",
-}
 
 _ALIASES = {"CALIBRATE": "CAL", "VERSION": "PING"}
 _FILLER = {"WORK", "OBJECT", "WOBJ"}
@@ -146,7 +128,7 @@ def parse_request(line: bytes) -> Request:
     for part in text.split(","):
         words = part.split()
         if not words:
-            raise CommandError("03", "empty field")
+            raise CommandError(ErrorCode.INVALID_ARGUMENT, "empty field")
         tokens.extend(words)
     tokens = [t.upper() for t in tokens]
     if tokens[0] == "GET" and len(tokens) > 1:
@@ -163,10 +145,10 @@ def echo_verb(verb: str) -> str:
 def parse_wobj(text: str, known: Collection[int]) -> int:
     """:raises CommandError: not a number (03) or not a configured work object (03)"""
     if not text.isdigit() or len(text) > 4:
-        raise CommandError("03", "work object must be a number")
+        raise CommandError(ErrorCode.INVALID_ARGUMENT, "work object must be a number")
     wobj = int(text)
     if wobj not in known:
-        raise CommandError("03", f"no work object {wobj}")
+        raise CommandError(ErrorCode.INVALID_ARGUMENT, f"no work object {wobj}")
     return wobj
 
 
@@ -176,10 +158,11 @@ def parse_timeout(text: str) -> float:
     :raises CommandError: (03)
     """
     if not _NUMBER.fullmatch(text):
-        raise CommandError("03", "timeout must be seconds (e.g. 120)")
+        raise CommandError(ErrorCode.INVALID_ARGUMENT, "timeout must be seconds (e.g. 120)")
     value = float(text)
     if not 0.0 < value <= _MAX_TIMEOUT_S:
-        raise CommandError("03", f"timeout must be in (0, {_MAX_TIMEOUT_S:.0f}] s")
+        raise CommandError(ErrorCode.INVALID_ARGUMENT,
+                           f"timeout must be in (0, {_MAX_TIMEOUT_S:.0f}] s")
     return value
 
 
@@ -197,7 +180,7 @@ def ok(verb: str, *fields: object) -> str:
     return ",".join(["OK", verb, *(str(f) for f in fields)])
 
 
-def er(verb: str, code: str, text: str = "") -> str:
+def er(verb: str, code: ErrorCode, text: str = "") -> str:
     reply = ",".join(["ER", verb, code] + ([text.replace(",", ";")] if text else []))
     return reply[:_REPLY_LIMIT]
 
@@ -230,7 +213,7 @@ class Status:
     wobj: int = 0
     percent: int = 0
     step: str = ""
-    code: str = ""
+    code: ErrorCode | str = ""
     missing: tuple[str, ...] = ()
 
     def fields(self) -> list[str]:
@@ -253,7 +236,7 @@ class JobView:
 
     verb: str
     wobj: int
-    code: str | None = None
+    code: ErrorCode | None = None
     message: str = ""
     drift_mm: float = 0.0
     drift_deg: float = 0.0
@@ -293,7 +276,7 @@ class CommandProcessor:
         if isinstance(item, Rejected):
             log.warning("client %s: rejected input (%s): %s", peer, item.reason,
                         quote(item.data, item.length))
-            return er("?", "11", item.reason)
+            return er("?", ErrorCode.BAD_LINE, item.reason)
         try:
             request = parse_request(item)
         except CommandError as err:
@@ -303,13 +286,14 @@ class CommandProcessor:
         handler = getattr(self, f"_do_{verb.lower()}", None) if verb in VERBS else None
         if handler is None:
             log.warning("client %s: unknown command %s", peer, quote(item))
-            return er(echo_verb(verb), "01", "unknown command; HELP lists them")
+            return er(echo_verb(verb), ErrorCode.UNKNOWN_COMMAND,
+                      "unknown command; HELP lists them")
         log.log(logging.INFO if verb in ("CAL", "CALW", "VERIFY", "ABORT") else logging.DEBUG,
                 "client %s: %s", peer, quote(item))
         try:
             return await handler(request)
         except CommandError as err:
-            if err.code in ("02", "03"):
+            if err.code in (ErrorCode.WRONG_ARGUMENT_COUNT, ErrorCode.INVALID_ARGUMENT):
                 log.warning("client %s: rejected %s: %s", peer, quote(item), err.text)
             if verb == "POSE":
                 return pose_tuple(None, int(err.code))
@@ -322,19 +306,21 @@ class CommandProcessor:
         except Exception:
             log.exception("client %s: internal error handling %s", peer, quote(item))
             if verb == "POSE":
-                return pose_tuple(None, 99)
-            return er(verb, "99", "internal error; see log")
+                return pose_tuple(None, int(ErrorCode.INTERNAL))
+            return er(verb, ErrorCode.INTERNAL, "internal error; see log")
 
     @staticmethod
     def _arity(request: Request, least: int, most: int) -> None:
         if not least <= len(request.args) <= most:
             want = str(least) if least == most else f"{least}-{most}"
-            raise CommandError("02", f"takes {want} argument{'s' if most != 1 else ''}")
+            raise CommandError(ErrorCode.WRONG_ARGUMENT_COUNT,
+                               f"takes {want} argument{'s' if most != 1 else ''}")
 
     def _full_flag(self, args: Iterable[str]) -> bool:
         flags = list(args)
         if any(f != "FULL" for f in flags):
-            raise CommandError("03", f"unknown option {flags[0][:12]}; only FULL")
+            raise CommandError(ErrorCode.INVALID_ARGUMENT,
+                               f"unknown option {flags[0][:12]}; only FULL")
         return bool(flags)
 
     async def _do_ping(self, request: Request) -> str:
@@ -369,7 +355,7 @@ class CommandProcessor:
         job = self.backend.start_job("CAL", wobj, full=full)
         await self._wait(job, timeout, "CALW")
         if job.code is not None:
-            raise CommandError(job.code, job.message or CODES.get(job.code, ""))
+            raise CommandError(job.code, job.message or ErrorCode(job.code).text)
         return ok("CALW", wobj)
 
     async def _do_verify(self, request: Request) -> str:
@@ -380,7 +366,7 @@ class CommandProcessor:
         job = self.backend.start_job("VERIFY", wobj, full=False)
         await self._wait(job, timeout, "VERIFY")
         if job.code is not None:
-            raise CommandError(job.code, job.message or CODES.get(job.code, ""))
+            raise CommandError(job.code, job.message or ErrorCode(job.code).text)
         return ok("VERIFY", wobj, "PASS" if job.passed else "FAIL", fixed(job.drift_mm, 3),
                   fixed(job.drift_deg, 4))
 
@@ -390,14 +376,15 @@ class CommandProcessor:
         except asyncio.TimeoutError:
             # Nobody waits for the result any more: do not leave the robot moving on its own.
             self.backend.abort(f"{verb} timeout after {timeout:g} s")
-            raise CommandError("10", f"no result within {timeout:g} s; aborted") from None
+            raise CommandError(ErrorCode.TIMEOUT,
+                               f"no result within {timeout:g} s; aborted") from None
 
     async def _do_result(self, request: Request) -> str:
         self._arity(request, 1, 1)
         wobj = parse_wobj(request.args[0], self.backend.work_object_ids())
         stored = self.backend.current_result(wobj)
         if stored is None:
-            raise CommandError("06", f"no result for work object {wobj}")
+            raise CommandError(ErrorCode.NO_RESULT, f"no result for work object {wobj}")
         return ok("RESULT", wobj, *result_fields(stored.base_T_wobj))
 
     async def _do_pose(self, request: Request) -> str:
@@ -405,7 +392,7 @@ class CommandProcessor:
         wobj = parse_wobj(request.args[0], self.backend.work_object_ids())
         stored = self.backend.current_result(wobj)
         if stored is None:
-            raise CommandError("06", f"no result for work object {wobj}")
+            raise CommandError(ErrorCode.NO_RESULT, f"no result for work object {wobj}")
         return pose_tuple(stored.base_T_wobj)
 
 

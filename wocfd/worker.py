@@ -30,7 +30,7 @@ from typing import Any
 
 from . import __version__, geometry
 from .config import Config
-from .errors import CalibrationAborted, CommandError, StoreError, WocfdError
+from .errors import CalibrationAborted, CommandError, ErrorCode, StoreError, WocfdError
 from .logs import setup_logging
 from .store import Store, camera_identity
 
@@ -78,7 +78,7 @@ def _engine():
     try:
         from .calibration.engine import calibrate
     except ImportError as err:
-        raise CommandError("99", "calibration engine not installed") from err
+        raise CommandError(ErrorCode.INTERNAL, "calibration engine not installed") from err
     return calibrate
 
 
@@ -306,7 +306,7 @@ class DeviceWorker:
                 job = self.jobs.get_nowait()
             except queue.Empty:
                 break
-            self.send("finished", {"run_id": job.run_id, "code": "12",
+            self.send("finished", {"run_id": job.run_id, "code": ErrorCode.ABORTED,
                                    "message": "aborted: stopping"})
         self.close_devices()
 
@@ -331,24 +331,27 @@ class DeviceWorker:
             outcome = self.calibrate(job, config, spec, observer)
             audit.finish("DONE", timings={"total_s": time.monotonic() - t0}, result=outcome)
         except CalibrationAborted as err:
-            code, message = "12", f"aborted: {job.abort_reason or err}"
+            code, message = ErrorCode.ABORTED, f"aborted: {job.abort_reason or err}"
         except WocfdError as err:
-            code = str(getattr(err, "code", "99"))
+            code = ErrorCode(err.code)
             message = getattr(err, "text", None) or str(err)
         except OSError as err:  # the state directory: disk full, permissions, I/O error
             log.error("%s of work object %d: writing the state directory: %s", job.verb,
                       job.wobj, err)
-            code, message = "13", f"state directory: {err.strerror or err}"
+            code = ErrorCode.STORE_UNREADABLE
+            message = f"state directory: {err.strerror or err}"
         except Exception as err:
             log.exception("%s of work object %d: internal error", job.verb, job.wobj)
-            code, message = "99", f"internal error: {type(err).__name__}: {err}"
+            code = ErrorCode.INTERNAL
+            message = f"internal error: {type(err).__name__}: {err}"
         if code is not None and job.abort.is_set():
-            code, message = "12", f"aborted: {job.abort_reason or 'abort'}"
+            code, message = ErrorCode.ABORTED, f"aborted: {job.abort_reason or 'abort'}"
         if code is not None:
             if audit is not None:
                 try:
-                    audit.finish("ABORTED" if code == "12" else "FAILED", code=code,
-                                 message=message, timings={"total_s": time.monotonic() - t0})
+                    audit.finish("ABORTED" if code is ErrorCode.ABORTED else "FAILED",
+                                 code=code, message=message,
+                                 timings={"total_s": time.monotonic() - t0})
                 except Exception as err:
                     log.error("could not finish the audit record: %s", err)
         try:
@@ -356,7 +359,7 @@ class DeviceWorker:
         except OSError as err:
             log.error("audit retention: %s", err)
         self.job = None
-        if code in ("08",) and self.camera is not None:
+        if code is ErrorCode.CAMERA_ERROR and self.camera is not None:
             close_quietly(self.camera)  # a camera that failed once is opened afresh
         self.send("finished", {"run_id": job.run_id, "code": code, "message": message,
                                **outcome.get("verify", {})})
@@ -374,11 +377,12 @@ class DeviceWorker:
                 log.error("ignoring the cached camera calibration: %s", err)
         if job.verb == "VERIFY":
             if cached is None:
-                raise CommandError("06", "no camera calibration cached; run CAL first")
+                raise CommandError(ErrorCode.NO_RESULT,
+                                   "no camera calibration cached; run CAL first")
             # Search where the part was last measured, not where the config says it should be.
             spec = dataclasses.replace(spec, nominal_base_T_wobj=job.stored_base_T_wobj)
         if self.needs_connect() or self.robot_error or self.camera_error:
-            raise CommandError("05", "robot or camera not ready")
+            raise CommandError(ErrorCode.NOT_READY, "robot or camera not ready")
         if job.abort.is_set():
             raise CalibrationAborted("START", job.abort_reason or "aborted")
         result = engine(self.robot, self.camera, spec, config.calibration,
