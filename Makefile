@@ -1,5 +1,6 @@
 # The two quick-start commands: `make sim` and `make test`.
-# Both create .venv on first use and install wocfd with its pinned dependencies into it.
+# Both create .venv on first use and install wocfd with its pinned dependencies, every
+# driver's vendor library (the 'all' extra) and the test tools into it.
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -10,13 +11,14 @@ STAMP  := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test]'
+	$(BIN)/pip install --quiet -e '.[all,test]'
 	touch $(STAMP)
 
 sim: $(STAMP)
 	$(BIN)/wocfd calibrate --sim
 
 test: $(STAMP)
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)

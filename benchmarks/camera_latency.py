@@ -89,7 +89,7 @@ def detection_run(args) -> dict | None:
     base_T_wobj = np.array(scene.work_object.base_T_wobj)
     kinds = ["raw"] + [f"q{q}" for q in args.jpeg_qualities]
     errors = {k: [] for k in kinds}
-    failures = {k: 0 for k in kinds}
+    failures = dict.fromkeys(kinds, 0)
     for _ in range(args.views):
         # a camera 250-400 mm above a random feature, looking roughly down at it
         name = list(features)[rng.integers(len(features))]

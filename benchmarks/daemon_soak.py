@@ -29,10 +29,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tests.daemonproc import Client, DaemonProcess  # noqa: E402
-from wocfd.errors import StoreError  # noqa: E402
-from wocfd.server import result_fields  # noqa: E402
-from wocfd.store import Store  # noqa: E402
+from tests.daemonproc import Client, DaemonProcess
+from wocfd.errors import StoreError
+from wocfd.server import result_fields
+from wocfd.store import Store
 
 
 def stored_results(state: Path) -> list[str]:

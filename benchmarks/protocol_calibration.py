@@ -122,7 +122,7 @@ def main() -> int:
                 print(f"seed {seed} {name}: {pos:.4f} mm, {ang:.4f} deg, {wall:.1f} s wall",
                       flush=True)
     ref = statistics.mean(e[0] for e in errors["sim"]) if "sim" in errors else None
-    print(f"\n|protocol|runs|mean error mm|max error mm|mean error deg|wall s per run|vs sim|")
+    print("\n|protocol|runs|mean error mm|max error mm|mean error deg|wall s per run|vs sim|")
     print("|-|-|-|-|-|-|-|")
     for name, rows in errors.items():
         pos = [r[0] for r in rows]

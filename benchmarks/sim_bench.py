@@ -20,7 +20,8 @@ from wocfd.sim.world import SimWorld
 
 def ms(samples):
     a = np.asarray(samples) * 1000.0
-    return f"median {np.median(a):6.2f} ms  p95 {np.percentile(a, 95):6.2f} ms  max {a.max():6.2f} ms"
+    return (f"median {np.median(a):6.2f} ms  p95 {np.percentile(a, 95):6.2f} ms  "
+            f"max {a.max():6.2f} ms")
 
 
 def timed(fn, n):

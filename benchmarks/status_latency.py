@@ -19,7 +19,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tests.daemonproc import Client, DaemonProcess  # noqa: E402
+from tests.daemonproc import Client, DaemonProcess
 
 
 def percentile(values: list[float], q: float) -> float:
@@ -42,7 +42,7 @@ def poller(port: int, rate_hz: float, stop: threading.Event, busy: list, other: 
                 (busy if reply.startswith("OK,STATUS,BUSY") else other).append(dt_ms)
                 next_at += period
                 time.sleep(max(0.0, next_at - time.monotonic()))
-    except Exception as err:  # report, do not hide
+    except Exception as err:  # noqa: BLE001 (report, do not hide)
         errors.append(repr(err))
 
 

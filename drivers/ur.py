@@ -21,9 +21,13 @@ from __future__ import annotations
 import logging
 import math
 import threading
-from typing import Any, Callable, Literal
+from collections.abc import Callable
+from typing import Any, Literal
 
+import dashboard_client  # ur-rtde: imported on plugin load, so a missing one names its extra
 import numpy as np
+import rtde_control
+import rtde_receive
 
 from wocfd import geometry
 from wocfd.clock import Clock
@@ -168,7 +172,7 @@ class _BoundedCaller:
         def run():
             try:
                 box["value"] = fn(*args)
-            except BaseException as err:  # handed to the waiting caller
+            except BaseException as err:  # noqa: BLE001 (handed to the waiting caller)
                 box["error"] = err
             finally:
                 done.set()
@@ -268,9 +272,6 @@ class UrRobot(Robot):
 
     # lifecycle
     def _connect(self) -> None:
-        import rtde_control
-        import rtde_receive
-
         freq = self.rtde_frequency_hz or -1.0
         self._clock_map = ControllerClock()
         try:
@@ -327,8 +328,6 @@ class UrRobot(Robot):
 
     def _dashboard(self, action: Callable[[Any], Any]) -> Any:
         """Run ``action(dashboard_client)`` on a fresh dashboard connection."""
-        import dashboard_client
-
         dash = dashboard_client.DashboardClient(self.host)
         dash.connect()
         try:
@@ -395,7 +394,7 @@ class UrRobot(Robot):
         try:
             if self._live():
                 self._release()
-        except Exception as err:  # letting go must not keep the connection open
+        except Exception as err:  # noqa: BLE001 (letting go must not keep the connection open)
             log.warning("UR %s: handing the robot back failed: %s", self.host, err)
         finally:
             self._disconnect_interfaces()
@@ -422,7 +421,7 @@ class UrRobot(Robot):
             try:
                 # its own thread: a wedged earlier call must not stop the disconnect
                 _BoundedCaller(f"UR {self.host}").call(2.0, iface.disconnect)
-            except Exception as err:  # nothing more to do with a dead interface
+            except Exception as err:  # noqa: BLE001 (nothing more to do with a dead interface)
                 log.warning("UR %s: disconnect: %s", self.host, err)
         self._caller = _BoundedCaller(f"UR {self.host}")
 

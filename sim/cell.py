@@ -25,6 +25,7 @@ from typing import Any
 import yaml
 
 from wocfd.errors import ConfigError
+from wocfd.plugins import missing_module_hint
 
 
 @dataclass(frozen=True)
@@ -64,19 +65,18 @@ def start_emulator(kind: str, world: Any, host: str, port: int | None,
     try:
         module = importlib.import_module(module_name)
     except ImportError as err:
-        raise ConfigError("sim-cell", "kind", f"the {kind} emulator ({module_name}) is not "
-                          f"available: {err}") from err
+        why = (f"needs {missing_module_hint(err)}" if isinstance(err, ModuleNotFoundError)
+               else f"is not available: {err}")
+        raise ConfigError("sim-cell", "kind", f"the {kind} emulator ({module_name}) {why}") \
+            from err
     return getattr(module, function)(world, host, port if port is not None else
                                      entry.default_port, options)
 
 
 def start_camera_stream(world: Any, host: str, port: int, fps: float) -> Any:
     """The world's camera view as MJPEG over HTTP (``wocfd.sim.stream``)."""
-    try:
-        from wocfd.sim.stream import start_stream
-    except ImportError as err:
-        raise ConfigError("sim-cell", "stream", "the MJPEG stream (wocfd.sim.stream) is not "
-                          f"available: {err}; run with --no-stream") from err
+    from wocfd.sim.stream import start_stream
+
     return start_stream(world, host=host, port=port, fps=fps)
 
 

@@ -312,7 +312,7 @@ class _LoopThread:
         self._stop = asyncio.Event()
         try:
             await self._setup()
-        except BaseException as err:  # report any start failure to the starting thread
+        except BaseException as err:  # noqa: BLE001 (report any start failure to the starting thread)
             self._error = err
             self._started.set()
             return
@@ -542,7 +542,7 @@ class ItriRfc2217Emulator:
         while not self._closed.is_set():
             try:
                 client, _ = self._listener.accept()
-            except (socket.timeout, OSError):
+            except (TimeoutError, OSError):
                 continue
             self._clients.append(client)
             self._bridge(client)   # one client at a time, as a terminal-server port
@@ -568,7 +568,7 @@ class ItriRfc2217Emulator:
             while not self._closed.is_set():
                 try:
                     data = client.recv(4096)
-                except socket.timeout:
+                except TimeoutError:
                     continue
                 if not data:
                     break

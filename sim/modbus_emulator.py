@@ -150,7 +150,7 @@ class ModbusEmulator:
             self._server = ModbusTcpServer(self._device(), address=(self.host, self.port))
             await self._server.serve_forever(background=True)
             self.port = self._server.transport.sockets[0].getsockname()[1]
-        except BaseException as err:  # report any start failure to the starting thread
+        except BaseException as err:  # noqa: BLE001 (report any start failure to the starting thread)
             self._start_error = err
             self._started.set()
             return

@@ -139,7 +139,8 @@ class Scene:
         """A short name: the file's stem, or ``source`` when it is not a file."""
         return Path(self.source).stem if self.source.endswith((".yaml", ".yml")) else self.source
 
-    def work_object_spec(self, id: int = 1, name: str | None = None) -> WorkObjectSpec:
+    def work_object_spec(self, id: int = 1,  # noqa: A002 (the config key and callers say id)
+                         name: str | None = None) -> WorkObjectSpec:
         """The work object as the calibration sees it: the nominal pose and the designated points,
         whose CAD coordinates are the features' coordinates (roles origin, x_axis, xy_plane, then
         the extras)."""
@@ -152,7 +153,7 @@ class Scene:
                               nominal_base_T_wobj=np.array(self.nominal.base_T_wobj),
                               points=tuple(points))
 
-    def replace(self, **changes) -> "Scene":
+    def replace(self, **changes) -> Scene:
         """A copy with some top-level fields replaced (``dataclasses.replace``)."""
         return dataclasses.replace(self, **changes)
 

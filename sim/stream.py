@@ -273,7 +273,7 @@ class StreamHandle:
                     return
             try:
                 jpeg = self._render_once()
-            except Exception as err:  # a broken world must not kill the server thread
+            except Exception as err:  # noqa: BLE001 (a broken world must not kill the server thread)
                 error = f"{type(err).__name__}: {err}"
                 if error != self.last_error:        # once per kind of failure, not per frame
                     log.error("stream %s: render failed, no frames until it works again: %s",
@@ -331,7 +331,7 @@ class _Handler(BaseHTTPRequestHandler):
     server: _Server
     protocol_version = "HTTP/1.0"
 
-    def do_GET(self):  # noqa: N802 (http.server's naming)
+    def do_GET(self):
         stream = self.server.stream
         path = self.path.split("?", 1)[0]
         if path in (STREAM_PATH, "/"):

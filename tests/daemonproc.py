@@ -66,8 +66,8 @@ class DaemonProcess:
         self.proc: subprocess.Popen | None = None
         self.port = 0
 
-    def start(self, timeout: float = 60.0) -> "DaemonProcess":
-        self._log = open(self.log_path, "ab")
+    def start(self, timeout: float = 60.0) -> DaemonProcess:
+        self._log = open(self.log_path, "ab")  # noqa: SIM115 (closed in stop())
         offset = self.log_path.stat().st_size
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "wocfd", "--log-level", self.log_level, "serve",

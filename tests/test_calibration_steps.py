@@ -42,7 +42,8 @@ def test_central_difference_jacobian_is_exact_at_the_feature():
     assert np.allclose(jac, numeric, rtol=1e-4, atol=1e-4)
     orient = steps.orientation_from_jacobian(jac)
     depth = steps.depth_from_q(q, np.eye(3), orient.base_R_camera, d)
-    assert depth == pytest.approx(np.linalg.norm(g.transform_points(g.invert(cam), feature)), rel=0.01)
+    assert depth == pytest.approx(np.linalg.norm(g.transform_points(g.invert(cam), feature)),
+                                  rel=0.01)
 
 
 def test_polar_decomposition_recovers_an_isotropic_camera():

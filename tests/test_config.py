@@ -170,7 +170,7 @@ def test_check_config_lists_every_error_with_file_key_and_reason(tmp_path):
     path = write(tmp_path, BAD)
     errors = check_config(path)
     keys = {e.key for e in errors}
-    assert EXPECTED_BAD_KEYS <= keys, EXPECTED_BAD_KEYS - keys
+    assert keys >= EXPECTED_BAD_KEYS, EXPECTED_BAD_KEYS - keys
     assert all(e.file == str(path) and e.reason for e in errors)
     text = {e.key: e.reason for e in errors}
     assert "unknown option" in text["robot.wrold"] and "world" in text["robot.wrold"]

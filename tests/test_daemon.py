@@ -144,7 +144,7 @@ def test_concurrent_clients_during_a_calibration(calibrated):
                     reply = c.ask("STATUS")
                     assert reply.startswith("OK,STATUS,"), reply
                     n[0] += 1
-        except Exception as err:
+        except Exception as err:  # noqa: BLE001 (the test thread hands every failure to the test)
             errors.append(err)
 
     counts = [[0] for _ in range(8)]
@@ -271,7 +271,7 @@ def receive(sock, want, timeout=30.0):
         sock.settimeout(max(0.01, deadline - time.monotonic()))
         try:
             got.append(sock.recv(4096).decode())
-        except socket.timeout:
+        except TimeoutError:
             break
         if want in got[-1].split("\n"):
             return got
@@ -552,7 +552,7 @@ def test_the_netcat_session_in_the_examples_is_what_the_daemon_says(tmp_path):
     try:
         daemon.wait_status(lambda r: r == "OK,STATUS,IDLE", timeout=30)
         for request, expected in sessions:
-            if request.startswith(b"calibrate") or request.startswith(b"get status"):
+            if request.startswith((b"calibrate", b"get status")):
                 continue  # the polling example depends on timing
             got = []
             with daemon.client() as c:

@@ -8,7 +8,6 @@ import time
 
 import numpy as np
 import pytest
-import serial
 
 from wocfd import geometry
 from wocfd.drivers.itri7a6 import (ControllerRefusal, Itri7a6Robot, RasDialect, RasLink,
@@ -38,8 +37,9 @@ def test_default_dialect_renders_the_documented_commands():
 
 
 def test_dialect_overrides_are_checked():
-    assert dialect_from_mapping({"get_pose": "NETS_GETDEG {ip}",
-                                 "get_joints": "NETS_GETPOS {ip}"}).verb("get_pose") == "NETS_GETDEG"
+    dialect = dialect_from_mapping({"get_pose": "NETS_GETDEG {ip}",
+                                    "get_joints": "NETS_GETPOS {ip}"})
+    assert dialect.verb("get_pose") == "NETS_GETDEG"
     with pytest.raises(ValueError, match="dialect.get_pos: unknown key"):
         dialect_from_mapping({"get_pos": "X"})
     with pytest.raises(ValueError, match="unknown placeholder"):
@@ -288,7 +288,8 @@ def test_reconnect_after_server_restart_sets_speeds_again(world):
         emu = itri_emulator.start(world, HOST, port, {"time_scale": 20.0})
         r.move_linear(offset(r.flange_pose(), dx=10.0), SLOW)
         v = verbs(emu)
-        assert v.index("SETPTPSPEED") < v.index("MOVL") and v.index("SETLINESPEED") < v.index("MOVL")
+        assert v.index("SETPTPSPEED") < v.index("MOVL")
+        assert v.index("SETLINESPEED") < v.index("MOVL")
     finally:
         r.close()
         emu.close()

@@ -1,9 +1,7 @@
 """The Robot and Camera base classes (the checks around driver hooks), entry-point discovery and
 typed plugin options."""
 
-import math
 import sys
-import textwrap
 
 import numpy as np
 import pytest
@@ -178,6 +176,24 @@ def test_an_unknown_plugin_and_a_broken_plugin_are_different_errors(tmp_path, mo
     with pytest.raises(DriverUnavailableError, match="'broken' .* failed to import: "
                                                      "ImportError: needs libfoo.so"):
         load_plugin(ROBOT_GROUP, "broken")
+
+
+@pytest.mark.parametrize("name, module, vendor, library, extra", [
+    ("ur_rtde", "wocfd.drivers.ur", "rtde_control", "ur-rtde", "ur"),
+    ("modbus", "wocfd.drivers.modbus", "pymodbus", "pymodbus", "modbus"),
+    ("itri7a6", "wocfd.drivers.itri7a6", "serial", "pyserial", "serial"),
+])
+def test_a_missing_vendor_library_names_the_extra_to_install(monkeypatch, name, module, vendor,
+                                                             library, extra):
+    # as if the library were not installed: None in sys.modules makes its import fail
+    for loaded in [m for m in sys.modules if m == vendor or m.startswith(vendor + ".")]:
+        monkeypatch.delitem(sys.modules, loaded)
+    monkeypatch.setitem(sys.modules, vendor, None)
+    monkeypatch.delitem(sys.modules, module, raising=False)
+    with pytest.raises(DriverUnavailableError) as err:
+        load_plugin(ROBOT_GROUP, name)
+    assert f"needs {library} (module {vendor}), which is not installed: " \
+           f"pip install 'wocfd[{extra}]'" in str(err.value)
 
 
 def test_plugin_options_are_typed_and_named_in_errors():

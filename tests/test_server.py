@@ -4,7 +4,6 @@ test_daemon.py, as a subprocess with the real engine and the simulator)."""
 import asyncio
 import math
 import re
-import socket
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -244,7 +243,8 @@ def test_rejected_input_gets_code_11():
 @pytest.mark.parametrize("status, reply", [
     (Status("BUSY", "CAL", 1, 45, "POINTS"), "OK,STATUS,BUSY,CAL,1,45,POINTS"),
     (Status("DONE", "CAL", 1), "OK,STATUS,DONE,CAL,1"),
-    (Status("ERROR", "VERIFY", 2, code=ErrorCode.CALIBRATION_FAILED), "OK,STATUS,ERROR,VERIFY,2,07"),
+    (Status("ERROR", "VERIFY", 2, code=ErrorCode.CALIBRATION_FAILED),
+     "OK,STATUS,ERROR,VERIFY,2,07"),
     (Status("NOTREADY", missing=("robot", "camera")), "OK,STATUS,NOTREADY,robot+camera"),
 ])
 def test_status_replies(status, reply):

@@ -14,7 +14,7 @@ import pytest
 from wocfd import geometry
 from wocfd.calibration.model import CameraCalibration
 from wocfd.errors import StoreError
-from wocfd.store import Store, atomic_write, camera_identity, encode_png, read_json
+from wocfd.store import Store, atomic_write, camera_identity, encode_png
 
 
 def frame(x=400.0, yaw=-36.0):

@@ -127,7 +127,7 @@ def test_single_frame_endpoint_and_unknown_paths(stream):
 
 def test_world_clock_goes_into_the_stamp():
     class World:
-        class clock:            # the SimWorld shape: render() and clock.now()
+        class clock:  # noqa: N801 (the SimWorld shape: render() and clock.now())
             @staticmethod
             def now():
                 return 42.25

@@ -56,7 +56,7 @@ def test_execstart_is_a_valid_wocfd_command_line():
 def test_the_stop_timeout_leaves_room_for_the_abort():
     from wocfd.daemon import STOP_TIMEOUT_S, WORKER_EXIT_S
     service = unit_sections()["Service"]
-    assert STOP_TIMEOUT_S + WORKER_EXIT_S < float(service["TimeoutStopSec"].rstrip("s"))
+    assert float(service["TimeoutStopSec"].rstrip("s")) > STOP_TIMEOUT_S + WORKER_EXIT_S
 
 
 def installed_unit(tmp_path):
@@ -94,7 +94,7 @@ def test_systemd_analyze_security_exposure_is_low(tmp_path):
 def test_sysusers_declares_the_user_and_its_groups():
     lines = [line.split() for line in SYSUSERS.read_text().splitlines()
              if line.strip() and not line.startswith("#")]
-    assert ["u", "wocfd", "-"] == lines[0][:3] and lines[0][-1] == DEFAULT_STATE_DIR
+    assert lines[0][:3] == ["u", "wocfd", "-"] and lines[0][-1] == DEFAULT_STATE_DIR
     assert ["m", "wocfd", "video"] in lines and ["m", "wocfd", "dialout"] in lines
 
 

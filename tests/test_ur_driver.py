@@ -254,7 +254,7 @@ def test_a_move_past_its_deadline_is_stopped(ctl):
 def test_external_control_hands_over_and_back():
     host = "127.0.0.24"
     with UrEmulatorProcess(host, time_scale=10.0) as emu:
-        for attempt in range(2):      # a second session must find the URCap port free again
+        for _attempt in range(2):      # a second session must find the URCap port free again
             robot = UrRobot(host=host, mode="external_control", external_control_wait_s=10.0)
             # wocfd listens for the URCap (the daemon stays responsive while it waits), then
             # the operator presses Play and the External Control node fetches the script

@@ -126,7 +126,7 @@ def test_several_cusps_the_prediction_picks_one():
     truth = truth_px(camera, camera_T_wobj, features)
     assert 100.0 < math.dist(truth["origin"], truth["p5"]) < 200.0
     assert len(detect_cusps(image)) == 2
-    for name, p in truth.items():
+    for p in truth.values():
         predicted = np.array(p) + (12.0, -9.0)
         assert find_cusp(image, predicted, gate_px=30.0).distance_to(p) < 0.1
     centre = (639.5, 359.5)
@@ -143,7 +143,7 @@ def test_two_cusps_120_px_apart_are_told_apart():
     assert 110.0 < math.dist(truth["origin"], truth["b"]) < 130.0
     detections = detect_cusps(image)
     assert len(detections) == 2
-    for name, p in truth.items():
+    for p in truth.values():
         assert min(d.distance_to(p) for d in detections) < 0.1
         assert find_cusp(image, np.array(p) + (5.0, 5.0), gate_px=40.0).distance_to(p) < 0.1
 

@@ -24,7 +24,7 @@ class Camera:
     blur_px: float = 1.0
     grey_noise: float = 2.0
 
-    def with_(self, **changes) -> "Camera":
+    def with_(self, **changes) -> Camera:
         return replace(self, **changes)
 
 

@@ -138,7 +138,7 @@ class Config:
         return create_plugin(CAMERA_GROUP, dict(self.camera), file=self.source, key="camera",
                              clock=clock)
 
-    def work_object(self, id: int) -> WorkObjectSpec:
+    def work_object(self, id: int) -> WorkObjectSpec:  # noqa: A002 (the config key is id)
         """:raises ConfigError: no work object with that id is configured"""
         try:
             return self.work_objects[int(id)]
@@ -147,7 +147,7 @@ class Config:
             raise ConfigError(self.source, "work_objects",
                               f"no work object with id {id!r} (configured: {known})") from None
 
-    def replace(self, **changes: Any) -> "Config":
+    def replace(self, **changes: Any) -> Config:
         return dataclasses.replace(self, **changes)
 
 
@@ -303,7 +303,7 @@ def plugin_option_errors(group: str, block: Mapping[str, Any], *, file: str,
               and n not in INJECTED_ARGUMENTS}
     try:
         hints = typing.get_type_hints(init)
-    except Exception:  # unresolvable annotations in third-party code: check names only
+    except Exception:  # noqa: BLE001 (unresolvable annotations in third-party code: check names only)
         hints = {}
     found = []
     for option, value in block.items():

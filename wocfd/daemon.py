@@ -398,7 +398,8 @@ class Daemon:
         if self.config_path is None:
             log.warning("SIGHUP: no config file to reload (sim mode)")
             return False
-        sd_notify(f"RELOADING=1\nMONOTONIC_USEC={time.clock_gettime_ns(time.CLOCK_MONOTONIC) // 1000}")
+        now_us = time.clock_gettime_ns(time.CLOCK_MONOTONIC) // 1000
+        sd_notify(f"RELOADING=1\nMONOTONIC_USEC={now_us}")
         try:
             errors = check_config(self.config_path)
             if errors:

@@ -35,6 +35,11 @@ CAMERA_GROUP = "wocfd.cameras"
 #: Constructor arguments the daemon injects; a config may not set them.
 INJECTED_ARGUMENTS = frozenset({"clock", "limits"})
 
+#: vendor module -> (its distribution, the extra of pyproject.toml that installs it)
+VENDOR_LIBRARIES = {"rtde_control": ("ur-rtde", "ur"), "rtde_receive": ("ur-rtde", "ur"),
+                    "rtde_io": ("ur-rtde", "ur"), "dashboard_client": ("ur-rtde", "ur"),
+                    "pymodbus": ("pymodbus", "modbus"), "serial": ("pyserial", "serial")}
+
 
 # --- robot -----------------------------------------------------------------------------------
 
@@ -121,7 +126,8 @@ class Robot(ABC):
         st = self._usable_state()
         return st.base_T_flange.copy()
 
-    def move_linear(self, base_T_flange: np.ndarray, speed: MotionSpeed | None = None) -> np.ndarray:
+    def move_linear(self, base_T_flange: np.ndarray,
+                    speed: MotionSpeed | None = None) -> np.ndarray:
         """Move the flange in a straight line to ``base_T_flange``; block until the robot has
         stopped and settled. Returns the reported pose after the move.
 
@@ -141,7 +147,8 @@ class Robot(ABC):
         dist_mm, dist_rad = geometry.pose_distance(reached, base_T_flange)
         if dist_mm > self.reach_tolerance_mm or dist_rad > self.reach_tolerance_rad:
             raise DriverOperationError(
-                f"robot stopped {dist_mm:.3f} mm / {math.degrees(dist_rad):.3f} deg from the target")
+                f"robot stopped {dist_mm:.3f} mm / {math.degrees(dist_rad):.3f} deg from the "
+                "target")
         return reached.copy()
 
     def stop(self) -> None:
@@ -282,6 +289,9 @@ def load_plugin(group: str, name: str) -> type:
     ep = matches[0]
     try:
         cls = ep.load()
+    except ModuleNotFoundError as err:
+        raise DriverUnavailableError(
+            f"{kind} plugin {name!r} ({ep.value}) needs {missing_module_hint(err)}") from err
     except Exception as err:  # any import-time failure of third-party code
         raise DriverUnavailableError(
             f"{kind} plugin {name!r} ({ep.value}) failed to import: "
@@ -290,6 +300,16 @@ def load_plugin(group: str, name: str) -> type:
         raise DriverUnavailableError(f"{kind} plugin {name!r} ({ep.value}) is not a "
                                      f"{base.__name__} subclass")
     return cls
+
+
+def missing_module_hint(err: ModuleNotFoundError) -> str:
+    """What to install for a missing module: the extra when it is a vendor library."""
+    module = (err.name or "").partition(".")[0]
+    if module not in VENDOR_LIBRARIES:
+        return f"the Python module {module or err}, which is not installed"
+    library, extra = VENDOR_LIBRARIES[module]
+    return (f"{library} (module {module}), which is not installed: "
+            f"pip install 'wocfd[{extra}]' (or 'wocfd[all]')")
 
 
 def create_plugin(group: str, options: dict[str, Any], *, file: str, key: str,

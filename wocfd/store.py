@@ -31,9 +31,10 @@ import struct
 import threading
 import time
 import zlib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -358,7 +359,7 @@ class Store:
             stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")
             return f"{stamp}-{verb.lower()}-w{int(wobj)}-{os.getpid()}-{self._run_counter}"
 
-    def begin_audit(self, run_id: str, meta: Mapping[str, Any]) -> "AuditRecord":
+    def begin_audit(self, run_id: str, meta: Mapping[str, Any]) -> AuditRecord:
         return AuditRecord(self, run_id, meta)
 
     def audit_runs(self) -> list[str]:
@@ -515,7 +516,7 @@ def _jsonable(value: Any) -> Any:
     if callable(to_dict):
         try:
             return _jsonable(to_dict())
-        except Exception:  # a broken to_dict must not lose the record
+        except Exception:  # noqa: BLE001 (a broken to_dict must not lose the record)
             pass
     if hasattr(value, "__dataclass_fields__"):
         return {k: _jsonable(getattr(value, k)) for k in value.__dataclass_fields__}

@@ -30,8 +30,8 @@ at blur 1 / noise 2, 0.06 px at blur 2 / noise 5; a few ms with a prediction.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import cv2
 import numpy as np
@@ -728,7 +728,8 @@ def _robust_parabola(a: np.ndarray, r: np.ndarray):
     # The naive standard error is too small: neighbouring stations share pixels and the
     # leg's extent moves with the noise. Measured on rendered legs (blur 2, noise 5): the
     # curvature term scatters 2.4 times more than the naive error says.
-    k2_error = _CURVATURE_ERROR_INFLATION * rms * math.sqrt(float(np.linalg.inv(normal_matrix)[2, 2]))
+    k2_error = (_CURVATURE_ERROR_INFLATION * rms
+                * math.sqrt(float(np.linalg.inv(normal_matrix)[2, 2])))
     if abs(coef[2]) < max(_MIN_SAGITTA_PX, 3.0 * k2_error):
         b = basis[used, :2]
         coef = np.append(np.linalg.solve(b.T @ b, b.T @ r[used]), 0.0)

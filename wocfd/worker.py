@@ -51,7 +51,7 @@ def short(err: BaseException) -> str:
 def close_quietly(device) -> None:
     try:
         device.close()
-    except Exception as err:
+    except Exception as err:  # noqa: BLE001 (closing is best effort)
         log.warning("closing %s: %s", type(device).__name__, err)
 
 
@@ -68,7 +68,7 @@ def _drawer():
             return image
         try:
             return draw_detection(image, detection, target_px)
-        except Exception as err:  # a drawing bug must not fail a calibration
+        except Exception as err:  # noqa: BLE001 (a drawing bug must not fail a calibration)
             log.debug("draw_detection failed: %s", err)
             return image
     return draw
@@ -102,7 +102,7 @@ class WorkerJob:
 class _Observer:
     """The engine's observer: feeds the audit record and the parent's STATUS."""
 
-    def __init__(self, worker: "DeviceWorker", job: WorkerJob, audit, draw):
+    def __init__(self, worker: DeviceWorker, job: WorkerJob, audit, draw):
         self.worker = worker
         self.job = job
         self.audit = audit
@@ -207,7 +207,7 @@ class DeviceWorker:
         if robot is not None:
             try:  # at once, also in the middle of a move; the engine stops it again
                 robot.stop()
-            except Exception as err:
+            except Exception as err:  # noqa: BLE001 (the stop is best effort; the engine stops it again)
                 log.error("robot stop failed: %s", err)
 
     def report_devices(self) -> None:
@@ -234,7 +234,7 @@ class DeviceWorker:
                 self.robot.connect()
                 self.robot_error = ""
                 log.info("robot connected (%s)", config.robot.get("driver"))
-            except Exception as err:
+            except Exception as err:  # noqa: BLE001 (any driver failure is a not-ready robot)
                 self.robot_error = short(err)
         if self.camera is None or not self.camera.is_open:
             try:
@@ -243,7 +243,7 @@ class DeviceWorker:
                 self.camera.open()
                 self.camera_error = ""
                 log.info("camera opened (%s)", config.camera.get("driver"))
-            except Exception as err:
+            except Exception as err:  # noqa: BLE001 (any driver failure is a not-ready camera)
                 self.camera_error = short(err)
         return not self.needs_connect()
 
@@ -254,7 +254,7 @@ class DeviceWorker:
             return
         try:
             state = robot.state()
-        except Exception as err:
+        except Exception as err:  # noqa: BLE001 (any driver failure is a lost robot)
             self.robot_error = f"lost: {short(err)}"
             log.error("robot %s", self.robot_error)
             close_quietly(robot)
@@ -346,14 +346,13 @@ class DeviceWorker:
             message = f"internal error: {type(err).__name__}: {err}"
         if code is not None and job.abort.is_set():
             code, message = ErrorCode.ABORTED, f"aborted: {job.abort_reason or 'abort'}"
-        if code is not None:
-            if audit is not None:
-                try:
-                    audit.finish("ABORTED" if code is ErrorCode.ABORTED else "FAILED",
-                                 code=code, message=message,
-                                 timings={"total_s": time.monotonic() - t0})
-                except Exception as err:
-                    log.error("could not finish the audit record: %s", err)
+        if code is not None and audit is not None:
+            try:
+                audit.finish("ABORTED" if code is ErrorCode.ABORTED else "FAILED",
+                             code=code, message=message,
+                             timings={"total_s": time.monotonic() - t0})
+            except Exception as err:  # noqa: BLE001 (the run's outcome still goes out)
+                log.error("could not finish the audit record: %s", err)
         try:
             self.store.prune_audit(keep={job.run_id})
         except OSError as err:

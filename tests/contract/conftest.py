@@ -50,7 +50,7 @@ def _healthy(robot) -> bool:
         return False
     try:
         return robot.state().fault is None
-    except Exception:  # any failure to read the state means: start afresh
+    except Exception:  # noqa: BLE001 (any failure to read the state means: start afresh)
         return False
 
 

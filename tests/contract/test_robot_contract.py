@@ -46,7 +46,7 @@ def run_bounded(fn, bound_s=BOUND_S):
     def target():
         try:
             box["value"] = fn()
-        except BaseException as err:   # handed back to the test
+        except BaseException as err:  # noqa: BLE001 (handed back to the test)
             box["value"] = err
 
     t0 = time.monotonic()

@@ -51,7 +51,8 @@ def run_one(seed: int, method: str) -> dict:
     camera.open()
     out = {"seed": seed, "method": method}
     try:
-        result = calibrate(robot, camera, scene.work_object_spec(), CalibrationParams(method=method))
+        result = calibrate(robot, camera, scene.work_object_spec(),
+                           CalibrationParams(method=method))
     except CalibrationError as err:
         out.update(ok=False, reason=str(err))
         return out

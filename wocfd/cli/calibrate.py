@@ -83,7 +83,8 @@ def run(args: argparse.Namespace) -> int:
     out = result_to_json(result)
     if scene is not None:
         pos, ang = geometry.frame_error(result.base_T_wobj, scene.work_object.base_T_wobj)
-        out["truth_error"] = {"position_mm": round(pos, 6), "orientation_deg": round(math.degrees(ang), 6)}
+        out["truth_error"] = {"position_mm": round(pos, 6),
+                              "orientation_deg": round(math.degrees(ang), 6)}
     if args.json:
         json.dump(out, sys.stdout, indent=2)
         sys.stdout.write("\n")
@@ -136,12 +137,14 @@ def summary(result: CalibrationResult, truth: dict | None) -> str:
         f"work object {result.work_object}:",
         f"  base_T_wobj  xyz {xyz[0]:.3f} {xyz[1]:.3f} {xyz[2]:.3f} mm, "
         f"rpy {rpy[0]:.4f} {rpy[1]:.4f} {rpy[2]:.4f} deg",
-        f"  uncertainty  {result.uncertainty_mm:.3f} mm, {math.degrees(result.uncertainty_rad):.4f} deg (95 %)",
+        f"  uncertainty  {result.uncertainty_mm:.3f} mm, "
+        f"{math.degrees(result.uncertainty_rad):.4f} deg (95 %)",
         (f"  residual     {result.residual_mm:.3f} mm rms over {len(result.points_mm)} points"
          if len(result.points_mm) > 3 else "  residual     none: three points define the frame"),
         f"  {s.moves} moves, {s.images} images, {s.servo_iterations} servo iterations, "
         f"robot {s.robot_time_s:.1f} s, compute {s.compute_time_s:.2f} s",
     ]
     if truth:
-        lines.append(f"  truth error  {truth['position_mm']:.4f} mm, {truth['orientation_deg']:.4f} deg")
+        lines.append(f"  truth error  {truth['position_mm']:.4f} mm, "
+                     f"{truth['orientation_deg']:.4f} deg")
     return "\n".join(lines)

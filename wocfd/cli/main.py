@@ -1,7 +1,8 @@
 """The ``wocfd`` command line.
 
-Each subcommand lives in its own module of ``wocfd.cli`` with ``register(subparsers)``, which adds its parser and
-sets ``func`` to a callable taking the parsed arguments and returning the exit code.
+Each subcommand lives in its own module of ``wocfd.cli`` with ``register(subparsers)``, which
+adds its parser and sets ``func`` to a callable taking the parsed arguments and returning the
+exit code.
 """
 
 from __future__ import annotations
