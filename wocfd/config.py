@@ -9,10 +9,8 @@ The field-by-field reference is ``docs/config.md``; a commented example is
 from __future__ import annotations
 
 import dataclasses
-import inspect
 import ipaddress
 import math
-import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +26,7 @@ from .errors import ConfigError, WocfdError
 from .plugins import (CAMERA_GROUP, INJECTED_ARGUMENTS, ROBOT_GROUP, Camera, Robot,
                       create_plugin, load_plugin)
 from .safety import SafetyLimits
-from .typed import coerce, dataclass_from_mapping
+from .typed import argument_errors, coerce, dataclass_from_mapping
 
 DEFAULT_PATH = "/etc/wocfd/wocfd.yaml"
 DEFAULT_STATE_DIR = "/var/lib/wocfd"
@@ -297,32 +295,9 @@ def plugin_option_errors(group: str, block: Mapping[str, Any], *, file: str,
         cls = load_plugin(group, name)
     except WocfdError as err:
         return [ConfigError(file, f"{key}.driver", str(err))]
-    init = cls.__init__
-    params = {n: p for n, p in inspect.signature(init).parameters.items()
-              if n != "self" and p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)
-              and n not in INJECTED_ARGUMENTS}
-    try:
-        hints = typing.get_type_hints(init)
-    except Exception:  # noqa: BLE001 (unresolvable annotations in third-party code: check names only)
-        hints = {}
-    found = []
-    for option, value in block.items():
-        if option == "driver":
-            continue
-        if option not in params:
-            accepted = ", ".join(sorted(params)) or "none"
-            found.append(ConfigError(file, f"{key}.{option}",
-                                     f"unknown option of {name!r} (accepted: {accepted})"))
-            continue
-        try:
-            coerce(value, hints.get(option, Any), file=file, key=f"{key}.{option}")
-        except ConfigError as err:
-            found.append(err)
-    for option, p in params.items():
-        if p.default is inspect.Parameter.empty and option not in block:
-            found.append(ConfigError(file, f"{key}.{option}",
-                                     f"required option of {name!r} is missing"))
-    return found
+    options = {k: v for k, v in block.items() if k != "driver"}
+    return argument_errors(cls, options, file=file, key=key, reserved=INJECTED_ARGUMENTS,
+                           owner=name)[1]
 
 
 # --- work objects ----------------------------------------------------------------------------

@@ -22,22 +22,46 @@ def typed_arguments(cls: type, options: Mapping[str, Any], *, file: str, key: st
                     reserved: frozenset[str] = frozenset()) -> dict[str, Any]:
     """Check ``options`` against the keyword parameters of ``cls.__init__``; return them with
     ints widened to floats where a float is expected and lists turned into tuples where a tuple
-    is expected."""
+    is expected.
+
+    :raises ConfigError: the first problem :func:`argument_errors` finds
+    """
+    arguments, errors = argument_errors(cls, options, file=file, key=key, reserved=reserved)
+    if errors:
+        raise errors[0]
+    return arguments
+
+
+def argument_errors(cls: type, options: Mapping[str, Any], *, file: str, key: str,
+                    reserved: frozenset[str] = frozenset(),
+                    owner: str = "") -> tuple[dict[str, Any], list[ConfigError]]:
+    """The options that fit the keyword parameters of ``cls.__init__`` (converted as by
+    :func:`typed_arguments`) and every problem with the others: unknown, mistyped, missing.
+    ``owner`` (a plugin name) goes into the messages."""
     params = {n: p for n, p in inspect.signature(cls.__init__).parameters.items()
               if n != "self" and p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)
               and n not in reserved}
-    hints = typing.get_type_hints(cls.__init__)
-    out: dict[str, Any] = {}
+    try:
+        hints = typing.get_type_hints(cls.__init__)
+    except Exception:  # noqa: BLE001 (unresolvable annotations in third-party code: names only)
+        hints = {}
+    of = f" of {owner!r}" if owner else ""
+    arguments: dict[str, Any] = {}
+    errors: list[ConfigError] = []
     for name, value in options.items():
         if name not in params:
             accepted = ", ".join(sorted(params)) or "none"
-            raise ConfigError(file, f"{key}.{name}", f"unknown option (accepted: {accepted})")
-        out[name] = coerce(value, hints.get(name, Any), file=file, key=f"{key}.{name}")
-    missing = [n for n, p in params.items() if p.default is inspect.Parameter.empty
-               and n not in out]
-    if missing:
-        raise ConfigError(file, f"{key}.{missing[0]}", "required option is missing")
-    return out
+            errors.append(ConfigError(file, f"{key}.{name}",
+                                      f"unknown option{of} (accepted: {accepted})"))
+            continue
+        try:
+            arguments[name] = coerce(value, hints.get(name, Any), file=file, key=f"{key}.{name}")
+        except ConfigError as err:
+            errors.append(err)
+    errors.extend(ConfigError(file, f"{key}.{name}", f"required option{of} is missing")
+                  for name, p in params.items()
+                  if p.default is inspect.Parameter.empty and name not in options)
+    return arguments, errors
 
 
 def coerce(value: Any, hint: Any, *, file: str, key: str) -> Any:
