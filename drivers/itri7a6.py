@@ -37,7 +37,7 @@ from wocfd.errors import (ConfigError, ConnectionLostError, DriverOperationError
                           DriverTimeoutError, ProtocolError, RobotFaultError, UnreachableError)
 from wocfd.plugins import Robot, RobotFault, RobotState
 from wocfd.safety import MotionSpeed, SafetyLimits
-from wocfd.typed import dataclass_from_mapping
+from wocfd.typed import dataclass_from_mapping, require_positive
 
 log = logging.getLogger(__name__)
 
@@ -328,12 +328,9 @@ class Itri7a6Robot(Robot):
                  clock: Clock | None = None, limits: SafetyLimits | None = None,
                  settle_s: float = 0.0):
         super().__init__(clock=clock, limits=limits, settle_s=settle_s)
-        for name, value in (("timeout_s", timeout_s), ("poll_interval_s", poll_interval_s),
-                            ("line_speed_mm_s", line_speed_mm_s),
-                            ("start_timeout_s", start_timeout_s),
-                            ("move_timeout_factor", move_timeout_factor)):
-            if not value > 0.0:
-                raise ValueError(f"{name} must be positive")
+        require_positive(timeout_s=timeout_s, poll_interval_s=poll_interval_s,
+                         line_speed_mm_s=line_speed_mm_s, start_timeout_s=start_timeout_s,
+                         move_timeout_factor=move_timeout_factor)
         if not 0.0 < ptp_speed_percent <= 100.0:
             raise ValueError("ptp_speed_percent must be in (0, 100]")
         if move_timeout_margin_s < 0.0:

@@ -34,6 +34,7 @@ from wocfd.errors import (ConnectionLostError, DriverOperationError, DriverTimeo
                           ProtocolError, RobotFaultError, UnreachableError)
 from wocfd.plugins import Robot, RobotFault, RobotState
 from wocfd.safety import MotionSpeed, SafetyLimits
+from wocfd.typed import require_positive
 
 log = logging.getLogger(__name__)
 
@@ -145,8 +146,7 @@ class ModbusMap:
             raise ValueError("angle_unit must be deg or rad")
         if self.status_table not in ("holding", "input"):
             raise ValueError("status_table must be holding or input")
-        if not (self.linear_scale_mm > 0.0 and self.angular_scale > 0.0):
-            raise ValueError("linear_scale_mm and angular_scale must be positive")
+        require_positive(linear_scale_mm=self.linear_scale_mm, angular_scale=self.angular_scale)
         if not 1 <= self.heartbeat_mask <= 0xFFFF:
             raise ValueError("heartbeat_mask must be 1..65535")
         if self.rotation != "rotvec":
@@ -374,12 +374,9 @@ class ModbusRobot(Robot):
                  clock: Clock | None = None, limits: SafetyLimits | None = None,
                  settle_s: float = 0.0):
         super().__init__(clock=clock, limits=limits, settle_s=settle_s)
-        for name, value in (("timeout_s", timeout_s), ("poll_interval_s", poll_interval_s),
-                            ("ack_timeout_s", ack_timeout_s),
-                            ("heartbeat_timeout_s", heartbeat_timeout_s),
-                            ("move_timeout_factor", move_timeout_factor)):
-            if not value > 0.0:
-                raise ValueError(f"{name} must be positive")
+        require_positive(timeout_s=timeout_s, poll_interval_s=poll_interval_s,
+                         ack_timeout_s=ack_timeout_s, heartbeat_timeout_s=heartbeat_timeout_s,
+                         move_timeout_factor=move_timeout_factor)
         if move_timeout_margin_s < 0.0:
             raise ValueError("move_timeout_margin_s must not be negative")
         if not 0 <= port <= 65535 or not 0 <= device_id <= 255:

@@ -33,6 +33,7 @@ from wocfd.clock import Clock
 from wocfd.errors import (CameraError, CameraTimeoutError, DriverInitializationError,
                           WocfdError)
 from wocfd.plugins import Camera, Frame
+from wocfd.typed import require_positive
 
 log = logging.getLogger(__name__)
 
@@ -184,8 +185,7 @@ class CaptureCamera(Camera):
         super().__init__(clock=clock, grab_timeout_s=grab_timeout_s)
         if not (latency_s >= 0.0 and math.isfinite(latency_s)):
             raise ValueError("latency_s must be a non-negative number")
-        if not open_timeout_s > 0.0:
-            raise ValueError("open_timeout_s must be positive")
+        require_positive(open_timeout_s=open_timeout_s)
         if not reconnect_max_s >= RECONNECT_FIRST_S:
             raise ValueError(f"reconnect_max_s must be at least {RECONNECT_FIRST_S}")
         if discard_frames < 0:

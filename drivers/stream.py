@@ -24,6 +24,7 @@ import cv2
 
 from wocfd.clock import Clock
 from wocfd.errors import DriverInitializationError
+from wocfd.typed import require_positive
 
 from .opencv_capture import CaptureCamera
 
@@ -64,8 +65,7 @@ class StreamCamera(CaptureCamera):
         parts = urlsplit(url)
         if not parts.scheme or not (parts.netloc or parts.path):
             raise ValueError(f"url must look like scheme://host/path, got {url!r}")
-        if not read_timeout_s > 0.0:
-            raise ValueError("read_timeout_s must be positive")
+        require_positive(read_timeout_s=read_timeout_s)
         self.url = url
         self.read_timeout_s = float(read_timeout_s)
 

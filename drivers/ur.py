@@ -35,6 +35,7 @@ from wocfd.errors import (ConnectionLostError, DriverInitializationError, Driver
                           DriverTimeoutError, RobotFaultError, UnreachableError)
 from wocfd.plugins import Robot, RobotFault, RobotState
 from wocfd.safety import MotionSpeed, SafetyLimits
+from wocfd.typed import require_positive
 
 log = logging.getLogger(__name__)
 
@@ -234,15 +235,11 @@ class UrRobot(Robot):
         if handback_program and mode != "remote_control":
             raise ValueError("handback_program works in remote_control mode only (in "
                              "external_control the UR program continues by itself)")
-        for name, value in (("acceleration_mm_s2", acceleration_mm_s2),
-                            ("deceleration_mm_s2", deceleration_mm_s2),
-                            ("movel_rad_per_m", movel_rad_per_m), ("lost_after_s", lost_after_s),
-                            ("command_timeout_s", command_timeout_s),
-                            ("poll_interval_s", poll_interval_s),
-                            ("steady_speed_mm_s", steady_speed_mm_s),
-                            ("external_control_wait_s", external_control_wait_s)):
-            if not value > 0.0:
-                raise ValueError(f"{name} must be positive")
+        require_positive(acceleration_mm_s2=acceleration_mm_s2,
+                         deceleration_mm_s2=deceleration_mm_s2, movel_rad_per_m=movel_rad_per_m,
+                         lost_after_s=lost_after_s, command_timeout_s=command_timeout_s,
+                         poll_interval_s=poll_interval_s, steady_speed_mm_s=steady_speed_mm_s,
+                         external_control_wait_s=external_control_wait_s)
         if move_timeout_margin_s < 0.0 or rtde_frequency_hz < 0.0:
             raise ValueError("move_timeout_margin_s and rtde_frequency_hz must not be negative")
         if not 0 < ur_cap_port < 65536:

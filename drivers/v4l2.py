@@ -35,6 +35,7 @@ import cv2
 
 from wocfd.clock import Clock
 from wocfd.errors import DriverInitializationError
+from wocfd.typed import require_positive
 
 from .opencv_capture import CaptureCamera
 
@@ -187,8 +188,8 @@ class V4l2Camera(CaptureCamera):
             raise ValueError("give both width and height, or neither")
         if buffer_size is not None and not 1 <= buffer_size <= 10:
             raise ValueError(f"buffer_size must be 1..10, got {buffer_size}")
-        if fps is not None and not fps > 0:
-            raise ValueError(f"fps must be positive, got {fps}")
+        if fps is not None:
+            require_positive(fps=fps)
         if timestamps not in ("auto", "buffer", "receive"):
             raise ValueError(f"timestamps must be auto, buffer or receive, got {timestamps!r}")
         if (any(v is not None for v in (exposure, gain, focus))

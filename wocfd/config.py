@@ -26,7 +26,7 @@ from .errors import ConfigError, WocfdError
 from .plugins import (CAMERA_GROUP, INJECTED_ARGUMENTS, ROBOT_GROUP, Camera, Robot,
                       create_plugin, load_plugin)
 from .safety import SafetyLimits
-from .typed import argument_errors, coerce, dataclass_from_mapping
+from .typed import argument_errors, coerce, dataclass_from_mapping, require_positive
 
 DEFAULT_PATH = "/etc/wocfd/wocfd.yaml"
 DEFAULT_STATE_DIR = "/var/lib/wocfd"
@@ -82,9 +82,8 @@ class VerifyConfig:
     timeout_s: float = 300.0
 
     def __post_init__(self):
-        for name in ("position_tolerance_mm", "angle_tolerance_rad", "timeout_s"):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"{name} must be positive")
+        require_positive(position_tolerance_mm=self.position_tolerance_mm,
+                         angle_tolerance_rad=self.angle_tolerance_rad, timeout_s=self.timeout_s)
 
 
 @dataclass(frozen=True)

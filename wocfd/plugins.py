@@ -25,7 +25,7 @@ from .clock import SYSTEM_CLOCK, Clock
 from .errors import (CameraError, ConfigError, DriverNotFoundError, DriverOperationError,
                      DriverUnavailableError, RobotFaultError, StaleStateError, WocfdError)
 from .safety import MotionGate, MotionSpeed, SafetyLimits
-from .typed import typed_arguments
+from .typed import require_positive, typed_arguments
 
 log = logging.getLogger(__name__)
 
@@ -208,8 +208,7 @@ class Camera(ABC):
     """
 
     def __init__(self, *, clock: Clock | None = None, grab_timeout_s: float = 2.0):
-        if not grab_timeout_s > 0.0:
-            raise ValueError("grab_timeout_s must be positive")
+        require_positive(grab_timeout_s=grab_timeout_s)
         self.clock: Clock = clock or SYSTEM_CLOCK
         self.grab_timeout_s = float(grab_timeout_s)
         self._open = False

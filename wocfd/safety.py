@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import geometry
+from .typed import require_positive
 from .errors import LimitViolation
 
 
@@ -45,10 +46,9 @@ class SafetyLimits:
         lo, hi = np.asarray(self.envelope_min_mm), np.asarray(self.envelope_max_mm)
         if lo.shape != (3,) or hi.shape != (3,) or np.any(lo >= hi):
             raise ValueError("the envelope needs three (min < max) bounds")
-        for name in ("max_step_mm", "max_step_rad", "max_speed_mm_s", "max_speed_rad_s",
-                     "max_state_age_s"):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"{name} must be positive")
+        require_positive(max_step_mm=self.max_step_mm, max_step_rad=self.max_step_rad,
+                         max_speed_mm_s=self.max_speed_mm_s, max_speed_rad_s=self.max_speed_rad_s,
+                         max_state_age_s=self.max_state_age_s)
 
     @property
     def default_speed(self) -> MotionSpeed:

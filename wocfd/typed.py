@@ -18,6 +18,16 @@ from typing import Any
 from .errors import ConfigError
 
 
+def require_positive(**values: float) -> None:
+    """Check that every value is a positive number (NaN is not).
+
+    :raises ValueError: naming the first that is not
+    """
+    for name, value in values.items():
+        if not value > 0.0:
+            raise ValueError(f"{name} must be positive, got {value!r}")
+
+
 def typed_arguments(cls: type, options: Mapping[str, Any], *, file: str, key: str,
                     reserved: frozenset[str] = frozenset()) -> dict[str, Any]:
     """Check ``options`` against the keyword parameters of ``cls.__init__``; return them with
