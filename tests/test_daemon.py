@@ -94,6 +94,20 @@ def test_verify_remeasures_with_the_cached_camera_calibration(calibrated):
     assert "CAMERA_ORIENTATION" not in [t["to"] for t in record["transitions"]]
 
 
+def test_verify_without_a_cached_camera_calibration_is_refused_at_once(calibrated):
+    cache = calibrated.workdir / "state" / "camera"
+    aside = calibrated.workdir / "camera-aside"
+    cache.rename(aside)
+    try:
+        with calibrated.client() as c:
+            before = c.ask("STATUS")
+            reply = c.ask("VERIFY,1,300")
+            assert c.ask("STATUS") == before   # no run was started
+    finally:
+        aside.rename(cache)
+    assert reply == "ER,VERIFY,06,no camera calibration cached; run CAL first"
+
+
 def test_the_audit_record_holds_images_poses_transitions_and_timings(calibrated):
     store = Store(calibrated.workdir / "state")
     records = [store.read_audit(r) for r in store.audit_runs()]

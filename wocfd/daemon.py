@@ -25,7 +25,7 @@ from multiprocessing.connection import Connection
 
 from . import __version__
 from .config import Config, check_config, load_config
-from .errors import CommandError, ConfigError, ErrorCode
+from .errors import CommandError, ConfigError, ErrorCode, StoreError
 from .server import CommandProcessor, CommandServer, JobView, Status
 from .store import Store, StoredResult, camera_identity
 
@@ -229,6 +229,26 @@ class Daemon:
     def current_result(self, wobj: int) -> StoredResult | None:
         return self.store.current(wobj)
 
+    def _cached_camera_calibration(self, *, required: bool):
+        """The camera calibration cached for this robot and camera, the one place a run's
+        preconditions on it are checked (the worker runs with what it is sent).
+
+        :raises CommandError: ``required`` (VERIFY) and none is cached (06)
+        :raises StoreError: ``required`` and the cache is unreadable; without ``required`` that
+            is logged and the run calibrates the camera afresh
+        """
+        identity = camera_identity(dict(self.config.robot), dict(self.config.camera))
+        try:
+            cached = self.store.camera_calibration(identity)
+        except StoreError as err:
+            if required:
+                raise
+            log.error("ignoring the cached camera calibration: %s", err)
+            return None
+        if cached is None and required:
+            raise CommandError(ErrorCode.NO_RESULT, "no camera calibration cached; run CAL first")
+        return cached
+
     def start_job(self, verb: str, wobj: int, *, full: bool) -> Job:
         if self._stopping:
             raise CommandError(ErrorCode.NOT_READY, "shutting down")
@@ -247,13 +267,13 @@ class Daemon:
             if stored is None:
                 raise CommandError(ErrorCode.NO_RESULT,
                                    f"no result for work object {wobj} to verify")
-            identity = camera_identity(dict(config.robot), dict(config.camera))
-            if self.store.camera_calibration(identity) is None:
-                raise CommandError(ErrorCode.NO_RESULT,
-                                   "no camera calibration cached; run CAL first")
+        # VERIFY needs the cached camera calibration; CAL reuses it unless FULL
+        cached = (None if verb == "CAL" and full
+                  else self._cached_camera_calibration(required=verb == "VERIFY"))
         job = Job(verb=verb, wobj=wobj, full=full, run_id=self.store.new_run_id(verb, wobj))
         sent = self.worker.send("job", {
             "run_id": job.run_id, "verb": verb, "wobj": wobj, "full": full, "config": config,
+            "camera_calibration": cached,
             "stored_base_T_wobj": None if stored is None else stored.base_T_wobj,
             "stored_run_id": "" if stored is None else stored.run_id})
         if not sent:

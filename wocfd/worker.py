@@ -30,7 +30,7 @@ from typing import Any
 
 from . import __version__, geometry
 from .config import Config
-from .errors import CalibrationAborted, CommandError, ErrorCode, StoreError, WocfdError
+from .errors import CalibrationAborted, CommandError, ErrorCode, WocfdError
 from .logs import setup_logging
 from .store import Store, camera_identity
 
@@ -91,6 +91,7 @@ class WorkerJob:
     wobj: int
     full: bool
     config: Config
+    camera_calibration: Any = None  # the daemon's cached one (VERIFY, CAL without FULL) or None
     stored_base_T_wobj: Any = None
     stored_run_id: str = ""
     abort: threading.Event = dataclasses.field(default_factory=threading.Event)
@@ -366,18 +367,8 @@ class DeviceWorker:
     def calibrate(self, job: WorkerJob, config: Config, spec, observer) -> dict:
         engine = _engine()
         identity = camera_identity(dict(config.robot), dict(config.camera))
-        cached = None
-        if job.verb == "VERIFY" or not job.full:
-            try:
-                cached = self.store.camera_calibration(identity)
-            except StoreError as err:
-                if job.verb == "VERIFY":
-                    raise
-                log.error("ignoring the cached camera calibration: %s", err)
+        cached = job.camera_calibration   # VERIFY's preconditions: checked by the daemon
         if job.verb == "VERIFY":
-            if cached is None:
-                raise CommandError(ErrorCode.NO_RESULT,
-                                   "no camera calibration cached; run CAL first")
             # Search where the part was last measured, not where the config says it should be.
             spec = dataclasses.replace(spec, nominal_base_T_wobj=job.stored_base_T_wobj)
         if self.needs_connect() or self.robot_error or self.camera_error:
