@@ -18,7 +18,7 @@ from wocfd.sim.plugins import SimCamera, SimRobot
 from wocfd.sim.scene import default_scene, load_scene
 from wocfd.sim.world import create_world
 
-DATA = Path(__file__).parent / "data"
+SCENES = Path(__file__).resolve().parents[1] / "sim" / "scenes"  # the bundled scenes
 
 
 def cell(scene, name="cell", limits=None):
@@ -64,7 +64,7 @@ def test_random_scenes_calibrate_within_the_targets(seed):
 
 
 def test_paper_table2_scene():
-    scene = load_scene(DATA / "paper-table2.yaml")
+    scene = load_scene(SCENES / "paper-table2.yaml")
     _, robot, camera = cell(scene)
     rec = Recorder()
     result = calibrate(robot, camera, scene.work_object_spec(), observer=rec)
@@ -230,7 +230,7 @@ def test_the_paper_procedure_as_written_converges_slowly_where_it_converges():
 
 
 def test_the_paper_procedure_fails_with_a_clear_reason_where_it_stalls():
-    scene = load_scene(DATA / "paper-table2.yaml")
+    scene = load_scene(SCENES / "paper-table2.yaml")
     _, robot, camera = cell(scene)
     with pytest.raises(CalibrationError, match="did not converge"):
         calibrate(robot, camera, scene.work_object_spec(), CalibrationParams(method="paper"))
@@ -247,7 +247,7 @@ def test_a_configured_target_pixel_centres_the_anchor_first():
 
 
 def test_with_nothing_in_view_it_tries_the_stand_off_pose_above_the_nominal_origin():
-    scene = load_scene(DATA / "paper-table2.yaml")
+    scene = load_scene(SCENES / "paper-table2.yaml")
     start = scene.robot.start.copy()
     start[:3, 3] += [0.0, 250.0, 0.0]                   # the part is out of view from here
     scene = scene.replace(robot=type(scene.robot)(**{**scene.robot.__dict__, "start": start}))

@@ -8,7 +8,7 @@ import numpy as np
 import yaml
 from cli_helpers import installed_wocfd
 
-DATA = Path(__file__).parent / "data"
+SCENES = Path(__file__).resolve().parents[1] / "sim" / "scenes"  # the bundled scenes
 
 
 def wocfd(*args, timeout=120):
@@ -17,7 +17,7 @@ def wocfd(*args, timeout=120):
 
 
 def test_calibrate_sim_json_prints_the_scene_readme_object():
-    proc = wocfd("calibrate", "--sim", "--scene", str(DATA / "paper-table2.yaml"), "--json")
+    proc = wocfd("calibrate", "--sim", "--scene", str(SCENES / "paper-table2.yaml"), "--json")
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     for key in ("work_object", "base_T_wobj", "points_mm", "residual_mm", "stats"):
@@ -43,7 +43,7 @@ def test_calibrate_sim_without_a_file_uses_the_built_in_scene():
 
 
 def test_a_failed_calibration_exits_non_zero_with_one_clear_line(tmp_path):
-    scene = yaml.safe_load((DATA / "paper-table2.yaml").read_text())
+    scene = yaml.safe_load((SCENES / "paper-table2.yaml").read_text())
     scene["work_object"]["base_T_wobj"]["xyz"] = [900.0, 600.0, 88.0]   # nothing in view
     path = tmp_path / "empty.yaml"
     path.write_text(yaml.safe_dump(scene))
@@ -57,7 +57,7 @@ def test_a_failed_calibration_exits_non_zero_with_one_clear_line(tmp_path):
 
 
 def test_a_bad_scene_file_names_the_key(tmp_path):
-    scene = yaml.safe_load((DATA / "paper-table2.yaml").read_text())
+    scene = yaml.safe_load((SCENES / "paper-table2.yaml").read_text())
     scene["camera"]["fxx"] = 1000.0
     path = tmp_path / "bad.yaml"
     path.write_text(yaml.safe_dump(scene))

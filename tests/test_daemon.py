@@ -115,12 +115,7 @@ def test_the_audit_record_holds_images_poses_transitions_and_timings(calibrated)
     run_dir = calibrated.workdir / "state" / "audit" / record["run_id"]
     pngs = [(run_dir / i["file"]).read_bytes() for i in record["images"]]
     assert pngs and all(png[:8] == b"\x89PNG\r\n\x1a\n" for png in pngs)
-    try:
-        from wocfd.vision import draw_detection  # noqa: F401
-    except ImportError:
-        pass
-    else:  # the detection is drawn in colour on the grey image
-        assert all(png[25] == 2 for png in pngs)
+    assert all(png[25] == 2 for png in pngs)   # the detection drawn in colour on the grey image
     assert record["moves"] and len(record["moves"][0]["commanded"]) == 4
     assert record["transitions"][0]["from"] in ("IDLE", "idle")
     assert record["timings"]["wall_s"] > 0.0
@@ -415,9 +410,6 @@ def test_missing_devices_keep_the_daemon_up_and_are_retried(tmp_path):
 
 
 def test_an_unreachable_ur_controller_is_reported_not_fatal(tmp_path):
-    from wocfd.plugins import ROBOT_GROUP, available
-    if "ur_rtde" not in available(ROBOT_GROUP):
-        pytest.skip("the ur_rtde robot plugin is not installed")
     # nothing listens on 127.0.0.9: the real driver's connect fails at once
     path, _ = sim_config(tmp_path, robot={"driver": "ur_rtde", "host": "127.0.0.9"})
     daemon = DaemonProcess(tmp_path, "--config", str(path)).start()

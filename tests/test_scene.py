@@ -12,8 +12,8 @@ from wocfd.errors import ConfigError
 from wocfd.sim.random_scenes import random_scene, write_scene
 from wocfd.sim.scene import (default_scene, load_scene, parse_scene, scene_to_mapping)
 
-DATA = Path(__file__).parent / "data"
-PAPER = DATA / "paper-table2.yaml"
+SCENES = Path(__file__).resolve().parents[1] / "sim" / "scenes"  # the bundled scenes
+PAPER = SCENES / "paper-table2.yaml"
 
 
 def pose(xyz, rpy):

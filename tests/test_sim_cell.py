@@ -1,6 +1,5 @@
 """``wocfd sim-cell``: one emulator (and the camera stream) in the foreground, stopped cleanly."""
 
-import importlib.util
 import signal
 import subprocess
 import sys
@@ -14,8 +13,7 @@ from wocfd.errors import ConfigError
 from wocfd.sim import cell
 
 HOST = "127.0.0.25"
-SCENE = str(Path(__file__).parent / "data" / "paper-table2.yaml")
-HAS_STREAM = importlib.util.find_spec("wocfd.sim.stream") is not None
+SCENE = str(Path(__file__).resolve().parents[1] / "sim" / "scenes" / "paper-table2.yaml")
 
 
 SimCell = cell.SimCellProcess
@@ -46,7 +44,6 @@ def test_ur_sim_cell_serves_ur_rtde_and_stops_cleanly(sig):
     assert "sim-cell: stopping" in sim.rest
 
 
-@pytest.mark.skipif(not HAS_STREAM, reason="wocfd.sim.stream (camera branch) not merged yet")
 def test_ur_sim_cell_streams_the_camera_view():
     import cv2
 
@@ -86,11 +83,9 @@ def test_unknown_emulator_option_exits_with_a_clear_error():
     assert "colour: unknown option" in proc.stderr
 
 
-HAS_CONFIG = importlib.util.find_spec("wocfd.config") is not None
 EXAMPLE = Path(__file__).parent.parent / "examples" / "ur-sim-cell.yaml"
 
 
-@pytest.mark.skipif(not HAS_CONFIG, reason="wocfd.config (daemon branch) not merged yet")
 def test_the_example_config_calibrates_through_the_sim_cell(tmp_path):
     """examples/ur-sim-cell.yaml, moved to this test's address, through the front door:
     ``wocfd sim-cell ur`` and ``wocfd calibrate --config ... --json``."""

@@ -14,7 +14,7 @@ from wocfd.safety import MotionSpeed, SafetyLimits
 from wocfd.sim.plugins import SimCamera, SimRobot
 from wocfd.sim.world import SimWorld, Truth, get_world
 
-PAPER = str(Path(__file__).parent / "data" / "paper-table2.yaml")
+PAPER = str(Path(__file__).resolve().parents[1] / "sim" / "scenes" / "paper-table2.yaml")
 DEG = math.pi / 180.0
 
 

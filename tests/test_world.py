@@ -1,5 +1,6 @@
 import math
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -411,5 +412,6 @@ def test_open_world_refuses_a_second_scene(tmp_path):
     assert w.scene.seed == 7 and open_world("x", str(path)) is w
     assert open_world("x") is w
     with pytest.raises(ValueError, match="already runs scene"):
-        open_world("x", "tests/data/paper-table2.yaml")
+        open_world("x", str(Path(__file__).resolve().parents[1] / "sim" / "scenes"
+                            / "paper-table2.yaml"))
     assert load_scene(path).seed == 7

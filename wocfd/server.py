@@ -465,10 +465,6 @@ class CommandServer:
         self.terminator = terminator
         self.max_clients = max_clients
 
-    @property
-    def client_count(self) -> int:
-        return len(self._clients)
-
     def _make_room(self, newcomer: str) -> bool:
         """At the client limit, drop the client that has been idle longest (a PLC that
         reconnects must not be locked out by its own dead connection); never one whose request

@@ -56,16 +56,11 @@ def close_quietly(device) -> None:
 
 
 def _drawer():
-    """``wocfd.vision.draw_detection`` (the feature, the target pixel and a line of text) when
-    the vision module provides it, else the image as it is."""
-    try:
-        from .vision import draw_detection
-    except ImportError:
-        draw_detection = None
+    """``wocfd.vision.draw_detection`` (the feature, the target pixel and a line of text) for
+    the audit images; a drawing failure leaves the image as it is."""
+    from .vision import draw_detection
 
     def draw(image, detection, target_px=None):
-        if draw_detection is None:
-            return image
         try:
             return draw_detection(image, detection, target_px)
         except Exception as err:  # noqa: BLE001 (a drawing bug must not fail a calibration)
