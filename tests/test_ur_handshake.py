@@ -20,7 +20,7 @@ import pytest
 
 import rtde_control
 import rtde_receive
-from wocfd.sim.ur_emulator import UrEmulatorProcess
+from wocfd.sim.ur.controller import UrEmulatorProcess
 
 HOST = "127.0.0.22"
 GOLDEN = Path(__file__).parent / "data" / "ur_rtde_1.6.5_handshake.json"

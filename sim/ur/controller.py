@@ -1350,13 +1350,13 @@ class UrEmulatorControl:
 
 
 class UrEmulatorProcess:
-    """``python -m wocfd.sim.ur_emulator`` in its own process (ur_rtde's constructors hold the
+    """``python -m wocfd.sim.ur.controller`` in its own process (ur_rtde's constructors hold the
     GIL, so the emulator must never share an interpreter with a client)."""
 
     def __init__(self, host: str, scene: str | None = None, *, time_scale: float = 1.0,
                  extra_args: tuple[str, ...] = (), start_timeout_s: float = 15.0):
         self.host = host
-        args = [sys.executable, "-m", "wocfd.sim.ur_emulator", "--host", host,
+        args = [sys.executable, "-m", "wocfd.sim.ur.controller", "--host", host,
                 "--time-scale", str(time_scale), *extra_args]
         if scene:
             args += ["--scene", scene]
@@ -1409,8 +1409,8 @@ class UrEmulatorProcess:
 def load_world(scene_path: str | None) -> Any:
     """The world the emulator moves: a :class:`~wocfd.sim.world.SimWorld` of the scene file
     (None: the bundled default scene)."""
-    from .scene import default_scene, load_scene
-    from .world import SimWorld
+    from ..scene import default_scene, load_scene
+    from ..world import SimWorld
 
     return SimWorld(load_scene(scene_path) if scene_path else default_scene())
 
@@ -1441,7 +1441,7 @@ def start(world: Any, host: str, port: int | None = None,
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m wocfd.sim.ur_emulator",
+    p = argparse.ArgumentParser(prog="python -m wocfd.sim.ur.controller",
                                 description="UR controller emulator on loopback")
     p.add_argument("--host", default="127.0.0.2", help="loopback address (default 127.0.0.2)")
     p.add_argument("--scene", help="scene file (default: the bundled default scene)")
