@@ -54,7 +54,7 @@ def sim_robot(scene: str) -> Iterator[Robot]:
 @contextlib.contextmanager
 def ur_robot(scene: str, **options) -> Iterator[Robot]:
     from wocfd.drivers.ur import UrRobot
-    from wocfd.sim.ur.controller import UrEmulatorProcess
+    from wocfd.sim.ur.control import UrEmulatorProcess
 
     with UrEmulatorProcess(UR_HOST, scene, time_scale=1.0):
         with UrRobot(host=UR_HOST, **options) as robot:
@@ -99,7 +99,7 @@ def raw_ur_rtde(n: int, scene: str) -> dict[str, tuple[float, float]]:
     """ur_rtde alone: blocking moveL to the current pose, and getActualTCPPose."""
     import rtde_control
     import rtde_receive
-    from wocfd.sim.ur.controller import UrEmulatorProcess
+    from wocfd.sim.ur.control import UrEmulatorProcess
 
     with UrEmulatorProcess(UR_HOST, scene, time_scale=1.0):
         r = rtde_receive.RTDEReceiveInterface(UR_HOST)

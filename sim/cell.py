@@ -38,7 +38,7 @@ class EmulatorEntry:
 
 #: kind -> emulator; ``start(world, host, port, options) -> handle with close()``
 EMULATORS: dict[str, EmulatorEntry] = {
-    "ur": EmulatorEntry("wocfd.sim.ur.controller:start", None,
+    "ur": EmulatorEntry("wocfd.sim.ur.servers:start", None,
                         "UR controller for ur_rtde (RTDE 30004, dashboard 29999, script 30003)"),
     "modbus": EmulatorEntry("wocfd.sim.modbus_emulator:start", 1502,
                             "Modbus/TCP controller by the docs/modbus.md register map"),

@@ -74,7 +74,7 @@ def test_bad_arguments_are_clear_errors():
     with pytest.raises(ConfigError, match="unknown emulator"):
         cell.start_emulator("abb", None, HOST, None, {})
     with pytest.raises(ConfigError, match="fixed"):
-        from wocfd.sim.ur.controller import start
+        from wocfd.sim.ur.servers import start
         start(None, HOST, 1234, {})
 
 

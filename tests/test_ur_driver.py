@@ -15,7 +15,7 @@ from wocfd.plugins import ROBOT_GROUP, RobotFault, create_plugin, load_plugin
 from wocfd.safety import MotionSpeed, SafetyLimits
 from wocfd.drivers.ur import (ControllerClock, UrRobot, fault_from_status, movel_duration,
                               movel_speed, pose_from_ur, pose_to_ur)
-from wocfd.sim.ur.controller import UrEmulatorProcess
+from wocfd.sim.ur.control import UrEmulatorProcess
 
 HOST = "127.0.0.23"
 SLOW = MotionSpeed(10.0, math.radians(2.0))

@@ -10,7 +10,7 @@ import dashboard_client
 import rtde_control
 import rtde_receive
 from wocfd import geometry
-from wocfd.sim.ur.controller import UrEmulatorProcess
+from wocfd.sim.ur.control import UrEmulatorProcess
 
 HOST = "127.0.0.21"
 Control = rtde_control.RTDEControlInterface
@@ -227,7 +227,7 @@ def test_fault_switches_from_the_command_line(emulator):
     import sys
 
     def ctl(*words):
-        return subprocess.run([sys.executable, "-m", "wocfd.sim.ur.controller", "--host", HOST,
+        return subprocess.run([sys.executable, "-m", "wocfd.sim.ur", "--host", HOST,
                                "--ctl", *words], capture_output=True, text=True, timeout=30)
 
     assert ctl("fault", "protective_stop", "on").returncode == 0

@@ -20,7 +20,7 @@ import pytest
 
 import rtde_control
 import rtde_receive
-from wocfd.sim.ur.controller import UrEmulatorProcess
+from wocfd.sim.ur.control import UrEmulatorProcess
 
 HOST = "127.0.0.22"
 GOLDEN = Path(__file__).parent / "data" / "ur_rtde_1.6.5_handshake.json"
@@ -86,7 +86,7 @@ def test_handshake_matches_the_golden_transcript():
                                               "golden", "this ur_rtde", lineterm="", n=2))
         pytest.fail("ur_rtde no longer talks to a UR controller the way the emulator was built "
                     f"for (installed ur_rtde {metadata.version('ur_rtde')}). Review "
-                    "sim/ur_emulator.py against the change, then regenerate the golden file "
+                    "sim/ur/ against the change, then regenerate the golden file "
                     "(WOCFD_REGEN_GOLDEN=1).\n" + diff[:6000])
 
 

@@ -10,7 +10,7 @@ from target_base import ContractTarget
 from wocfd.drivers.stream import StreamCamera
 from wocfd.drivers.ur import UrRobot
 from wocfd.sim.cell import SimCellProcess
-from wocfd.sim.ur.controller import UrEmulatorProcess
+from wocfd.sim.ur.control import UrEmulatorProcess
 
 HOST = "127.0.0.31"
 NOBODY = "127.0.0.32"       # nothing listens here: a refused connection
