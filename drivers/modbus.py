@@ -9,8 +9,8 @@ controller keeps changing proves that its program is alive; no command is sent o
 heartbeat or on a status that was not read just now.
 
 Everything about the map is data (:class:`ModbusMap`): addresses, float32 word/byte order or
-scaled int16, the pose's rotation convention. The same class encodes and decodes for the
-controller emulator in ``wocfd.sim.modbus_emulator``.
+scaled int16, the pose's rotation convention. The controller emulator
+(``wocfd.sim.modbus_emulator``) has its own map, written from the same document.
 """
 
 from __future__ import annotations
@@ -187,6 +187,9 @@ class ModbusMap:
         return range(start, start + self.count(field))
 
     def _check_block(self, what: str, names: tuple[str, ...]) -> None:
+        if self.heartbeat_mask != 0xFFFF and \
+                self.address("heartbeat") == self.address("status_bits"):
+            names = tuple(n for n in names if n != "heartbeat")   # a heartbeat bit in STATUS
         spans = sorted(((self.span(n), n) for n in names), key=lambda sn: sn[0].start)
         for (a, na), (b, nb) in zip(spans, spans[1:]):
             if b.start < a.stop:
@@ -667,7 +670,7 @@ def _plan_reads(m: ModbusMap) -> list[tuple[int, int]]:
     spans = sorted((m.span(n) for n in STATUS_FIELDS), key=lambda r: r.start)
     reads: list[list[int]] = []
     for span in spans:
-        if reads and span.start == reads[-1][1] and span.stop - reads[-1][0] <= MAX_READ_REGISTERS:
+        if reads and span.start <= reads[-1][1] and span.stop - reads[-1][0] <= MAX_READ_REGISTERS:
             reads[-1][1] = max(reads[-1][1], span.stop)
         else:
             reads.append([span.start, span.stop])

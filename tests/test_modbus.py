@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 from pymodbus.client import ModbusTcpClient
 
+from polling import wait_for
+
 from wocfd import geometry
 from wocfd.drivers.modbus import (Command, ControllerError, Heartbeat, HeartbeatMonitor,
                                   ModbusMap, ModbusRobot, StatusBit, next_sequence)
@@ -36,18 +38,26 @@ SLOW = MotionSpeed(100.0, math.radians(30.0))
     ("big", "little", [0xC03F, 0x0000]),     # BADC (byte-swapped)
     ("little", "little", [0x0000, 0xC03F]),  # DCBA
 ])
-def test_float32_orders_match_known_registers(word_order, byte_order, registers):
-    m = ModbusMap(word_order=word_order, byte_order=byte_order)
+@pytest.mark.parametrize("side", [ModbusMap, modbus_emulator.RegisterMap])
+def test_float32_orders_match_known_registers(side, word_order, byte_order, registers):
+    # the values of docs/modbus.md, for the driver and the emulator (each written from it)
+    m = side(word_order=word_order, byte_order=byte_order)
     assert m.encode([1.5], "l") == registers
     assert m.decode(registers, "l") == [1.5]
 
 
-def test_int16_scaling_is_tenth_mm_and_hundredth_degree():
-    m = ModbusMap(encoding="int16")
+@pytest.mark.parametrize("side", [ModbusMap, modbus_emulator.RegisterMap])
+def test_int16_scaling_is_tenth_mm_and_hundredth_degree(side):
+    m = side(encoding="int16")
     assert m.encode([123.44, -0.1, 12.34], "lla") == [1234, 0xFFFF, 1234]
     assert m.decode([0x7FFF, 0x8000], "la") == pytest.approx([3276.7, -327.68])
     with pytest.raises(ValueError, match="does not fit a scaled int16"):
         m.encode([3300.0], "l")
+
+
+def test_driver_and_emulator_take_the_documented_map_options():
+    assert [f.name for f in fields(ModbusMap)] == \
+        [f.name for f in fields(modbus_emulator.RegisterMap)]
 
 
 @pytest.mark.parametrize("options", [
@@ -70,8 +80,9 @@ def test_pose_round_trip(options):
             assert dist_mm < 1e-3 and dist_rad < 1e-6
 
 
-def test_default_layouts():
-    f, i = ModbusMap(), ModbusMap(encoding="int16")
+@pytest.mark.parametrize("side", [ModbusMap, modbus_emulator.RegisterMap])
+def test_default_layouts(side):
+    f, i = side(), side(encoding="int16")
     assert [f.address(n) for n in ("cmd_code", "target", "speed", "cmd_seq")] == [0, 1, 13, 17]
     assert [i.address(n) for n in ("cmd_code", "target", "speed", "cmd_seq")] == [0, 1, 7, 9]
     status = ("status_bits", "ack_seq", "done_seq", "error_code", "heartbeat", "pose")
@@ -269,6 +280,17 @@ def test_frozen_heartbeat_is_a_fault_and_nothing_is_sent(emulator):
     time.sleep(0.1)
     assert robot.state().fault is None
     robot.close()
+
+
+def test_heartbeat_bit_inside_status(world):
+    # docs/modbus.md: the heartbeat may be a toggling bit b15 of STATUS
+    with start(world, heartbeat_address=100, heartbeat_mask=0x8000) as emu:
+        with robot_for(emu, heartbeat_timeout_s=0.3) as r:
+            r.move_linear(offset(r.flange_pose(), dx=10.0), SLOW)
+            assert r.state().fault is None
+            emu.faults.heartbeat_frozen = True
+            wait_for(lambda: r.state().fault is RobotFault.CONTROLLER_ERROR, 2.0,
+                     "the frozen heartbeat seen")
 
 
 def test_frozen_feedback_is_a_fault(world, emulator):

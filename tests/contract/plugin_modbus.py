@@ -13,7 +13,7 @@ import time
 import pytest
 
 from target_base import ContractTarget
-from wocfd.drivers.modbus import COMMAND_FIELDS, ModbusRobot
+from wocfd.drivers.modbus import ModbusRobot
 from wocfd.drivers.stream import StreamCamera
 from wocfd.sim.cell import SimCellProcess
 from wocfd.sim import modbus_emulator
@@ -63,7 +63,7 @@ class ModbusTarget(ContractTarget):
 
     def received(self):
         m, image = self.emulator.map, self.emulator.image
-        return self.emulator.writes, tuple(v for n in COMMAND_FIELDS for v in
+        return self.emulator.writes, tuple(v for n in modbus_emulator.COMMAND_FIELDS for v in
                                            image[m.span(n).start:m.span(n).stop])
 
     def controller_pose(self):
