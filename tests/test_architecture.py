@@ -28,7 +28,6 @@ VENDOR_MODULES = ("ur_rtde", "rtde_control", "rtde_receive", "rtde_io", "dashboa
 #: importer -> imported, tolerated until the emulators are written from docs/ alone (issue 8)
 KNOWN_SIM_TO_DRIVERS: set[tuple[str, str]] = {
     ("wocfd.sim.itri_emulator", "wocfd.drivers.itri7a6"),   # RasDialect
-    ("wocfd.sim.modbus_emulator", "wocfd.drivers.modbus"),  # COMMAND_FIELDS, STATUS_FIELDS
 }
 
 #: import cycles tolerated until their fix lands (issue 8): engine imports paper lazily, paper
