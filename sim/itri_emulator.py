@@ -3,8 +3,10 @@ of a SimWorld, on loopback TCP (:func:`start`), on a pseudo-terminal (:func:`sta
 driver's serial path) or behind an RFC 2217 terminal server (:func:`start_rfc2217`: pyserial's
 ``PortManager`` in front of the pty, for ``rfc2217://`` URLs).
 
-Dialect: the driver's :class:`~wocfd.drivers.itri7a6.RasDialect` (verbs, terminators, units,
-Euler convention), so a test can change both ends together. Requests end with the terminator
+Dialect: :class:`Dialect`, the command table of docs/itri7a6.md written from that document
+(verbs, terminators, units, Euler convention) with the driver's key names, so a test can
+change both ends with one mapping while neither side borrows the other's reading of the
+table. Requests end with the terminator
 (several ``\\n``-separated commands in one request are executed in order, as the ROS 1 client
 sends them); each reply token ends with the reply terminator. A command is answered ``IRA``, a
 query ``IRA`` and then its data in a second token. A query whose IP argument is not the
@@ -27,22 +29,24 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import os
 import socket
+import string
 import threading
 import time
 import tty
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import serial
 import serial.rfc2217
 
-from wocfd.drivers.itri7a6 import RasDialect, dialect_from_mapping
-from wocfd.errors import ConfigError, RobotFaultError, UnreachableError
+from wocfd import geometry
+from wocfd.errors import RobotFaultError, UnreachableError
 from wocfd.safety import MotionSpeed
 from wocfd.typed import dataclass_from_mapping
 
@@ -55,6 +59,74 @@ ERR_BUSY, ERR_NOT_READY, ERR_PROTECTIVE_STOP, ERR_EMERGENCY_STOP = 5, 6, 7, 8
 
 #: Longest request accepted (bytes before the terminator).
 MAX_REQUEST_BYTES = 4096
+
+
+@dataclass(frozen=True)
+class Dialect:
+    """The RAS command table as the controller reads it (docs/itri7a6.md, "The dialect"): the
+    first word of each template is the verb dispatched on, its placeholders name the
+    arguments in the order they arrive; reply numbers use ``number_format``, poses ``euler``
+    and ``angle_unit``; the run status reported is the first value of each ``run_status_*``."""
+
+    terminator: str = "\0"
+    reply_terminator: str = "\0"
+    ack_token: str = "IRA"
+    error_prefix: str = "ERR"
+    commands_acked: bool = True
+    get_pose: str = "NETS_GETPOS {ip}"
+    get_joints: str = "NETS_GETDEG {ip}"
+    get_run_status: str = "NETS_GETRUNSTATUS {ip}"
+    move_linear: str = "MOVL {x} {y} {z} {rx} {ry} {rz}"
+    move_joint: str = "MOVJ {j1} {j2} {j3} {j4} {j5} {j6}"
+    set_line_speed: str = "SETLINESPEED {mm_s}"
+    set_ptp_speed: str = "SETPTPSPEED {percent}"
+    stop: str = "STOP"
+    number_format: str = "{:.3f}"
+    angle_unit: Literal["deg", "rad"] = "deg"
+    euler: str = "xyz"
+    run_status_idle: tuple[int, ...] = (0,)
+    run_status_moving: tuple[int, ...] = (1,)
+    run_status_protective_stop: tuple[int, ...] = (2,)
+    run_status_emergency_stop: tuple[int, ...] = (3,)
+    run_status_program_stopped: tuple[int, ...] = (4,)
+
+    def __post_init__(self):
+        if not self.terminator or not self.reply_terminator:
+            raise ValueError("terminator and reply_terminator must not be empty")
+        if len({self.verb(n) for n in QUERIES}) != len(QUERIES):
+            raise ValueError("get_pose, get_joints and get_run_status need distinct verbs")
+        for name in ("run_status_idle", "run_status_moving", "run_status_protective_stop",
+                     "run_status_emergency_stop", "run_status_program_stopped"):
+            if not getattr(self, name):
+                raise ValueError(f"{name} needs at least one value")
+        geometry.euler_to_matrix(self.euler, (0.0, 0.0, 0.0))    # raises if unknown
+
+    def verb(self, name: str) -> str:
+        return getattr(self, name).split()[0].upper()
+
+    def arguments(self, name: str) -> list[str]:
+        """The placeholders of a template in the order they stand."""
+        return [f for _, f, _, _ in string.Formatter().parse(getattr(self, name)) if f]
+
+    def pose_values(self, base_T_flange: np.ndarray) -> list[float]:
+        """x, y, z (mm), then the Euler angles in ``euler`` order and ``angle_unit``."""
+        angles = geometry.matrix_to_euler(self.euler, np.asarray(base_T_flange)[:3, :3])
+        return [float(v) for v in np.asarray(base_T_flange)[:3, 3]] + self.angles_out(angles)
+
+    def pose_from_values(self, xyz, angles) -> np.ndarray:
+        return geometry.make_transform(
+            geometry.euler_to_matrix(self.euler, self.angles_in(angles)),
+            np.asarray(xyz, dtype=float))
+
+    def angles_out(self, radians) -> list[float]:
+        return [math.degrees(a) if self.angle_unit == "deg" else float(a) for a in radians]
+
+    def angles_in(self, angles) -> list[float]:
+        return [math.radians(a) if self.angle_unit == "deg" else float(a) for a in angles]
+
+
+#: the templates that are queries (they carry the client's IP and are answered with data)
+QUERIES = ("get_pose", "get_joints", "get_run_status")
 
 
 @dataclass(frozen=True)
@@ -94,7 +166,7 @@ class _Refusal(Exception):
 class RasController:
     """The controller logic, independent of the transport: ``handle`` one request line."""
 
-    def __init__(self, world, dialect: RasDialect, settings: EmulatorSettings):
+    def __init__(self, world, dialect: Dialect, settings: EmulatorSettings):
         self.world, self.dialect, self.settings = world, dialect, settings
         self.line_speed_mm_s = 100.0
         self.ptp_speed_percent = 10.0
@@ -212,7 +284,7 @@ class RasController:
         return ",".join(self.dialect.number_format.format(float(v)) for v in values)
 
     def _get_pose(self, args) -> list[str]:
-        return [self._format(self.dialect.pose_to_values(self._pose_now()))]
+        return [self._format(self.dialect.pose_values(self._pose_now()))]
 
     def _get_joints(self, args) -> list[str]:
         return [self._format(self.dialect.angles_out(self._joints_now()))]
@@ -247,16 +319,23 @@ class RasController:
             self._refuse(self._fault_error() or ERR_NOT_READY, str(err).replace(",", ";"))
         self._motion = (motion, time.monotonic())
 
+    def _named(self, template: str, args: list[str]) -> dict[str, float]:
+        """The numbers of a command by the placeholder names of its template."""
+        names = self.dialect.arguments(template)
+        return dict(zip(names, self._numbers(args, len(names))))
+
     def _move_linear(self, args) -> list[str]:
-        values = self._numbers(args, 6)
+        v = self._named("move_linear", args)
         self._check_can_move()
-        target = self.dialect.values_to_pose(values)
+        target = self.dialect.pose_from_values([v["x"], v["y"], v["z"]],
+                                               [v["rx"], v["ry"], v["rz"]])
         speed = MotionSpeed(self.line_speed_mm_s, np.radians(self.settings.rotation_speed_deg_s))
         self._start(lambda: self.world.plan_move(target, speed))
         return []
 
     def _move_joint(self, args) -> list[str]:
-        joints = np.array(self.dialect.angles_in(self._numbers(args, 6)))
+        v = self._named("move_joint", args)
+        joints = np.array(self.dialect.angles_in([v[f"j{i}"] for i in range(1, 7)]))
         if self._arm is None:
             self._refuse(ERR_UNKNOWN, "this simulated robot has no joints")
         violations = self._arm.limit_violations(joints)
@@ -357,7 +436,7 @@ class _LoopThread:
 class ItriEmulator(_LoopThread):
     """The RAS emulator on loopback TCP; use :func:`start`."""
 
-    def __init__(self, world, host: str, port: int, dialect: RasDialect,
+    def __init__(self, world, host: str, port: int, dialect: Dialect,
                  settings: EmulatorSettings):
         super().__init__(f"itri-emulator:{port}")
         self.world, self.host, self.port = world, host, port
@@ -434,7 +513,7 @@ class ItriEmulator(_LoopThread):
 class ItriPtyEmulator(_LoopThread):
     """The RAS emulator on a pseudo-terminal: the driver opens ``device`` as a serial port."""
 
-    def __init__(self, world, dialect: RasDialect, settings: EmulatorSettings):
+    def __init__(self, world, dialect: Dialect, settings: EmulatorSettings):
         super().__init__("itri-emulator:pty")
         self.world, self.dialect, self.settings = world, dialect, settings
         self.faults = EmulatorFaults()
@@ -602,12 +681,10 @@ class ItriRfc2217Emulator:
         self.close()
 
 
-def _split_options(options: Mapping[str, Any] | None) -> tuple[RasDialect, EmulatorSettings]:
+def _split_options(options: Mapping[str, Any] | None) -> tuple[Dialect, EmulatorSettings]:
     options = dict(options or {})
-    try:
-        dialect = dialect_from_mapping(options.pop("dialect", None))
-    except ValueError as err:
-        raise ConfigError("<itri7a6 emulator options>", "itri7a6", str(err)) from err
+    dialect = dataclass_from_mapping(Dialect, options.pop("dialect", None),
+                                     file="<itri7a6 emulator options>", key="itri7a6.dialect")
     settings = dataclass_from_mapping(EmulatorSettings, options,
                                       file="<itri7a6 emulator options>", key="itri7a6")
     return dialect, settings
@@ -618,7 +695,7 @@ def start(world, host: str = "127.0.0.1", port: int = 0,
     """Start a RAS emulator for ``world`` on TCP in a background thread.
 
     :param port: 0 picks a free port; read it back from the handle's ``port``
-    :param options: ``EmulatorSettings`` keys and ``dialect`` (RasDialect overrides)
+    :param options: ``EmulatorSettings`` keys and ``dialect`` (:class:`Dialect` overrides)
     """
     dialect, settings = _split_options(options)
     emulator = ItriEmulator(world, host, port, dialect, settings)

@@ -5,10 +5,10 @@ import math
 import socket
 import threading
 import time
+from dataclasses import fields
 
 import numpy as np
 import pytest
-import serial
 
 from wocfd import geometry
 from wocfd.drivers.itri7a6 import (ControllerRefusal, Itri7a6Robot, RasDialect, RasLink,
@@ -35,6 +35,14 @@ def test_default_dialect_renders_the_documented_commands():
     assert d.render("get_pose", ip="192.168.1.20") == "NETS_GETPOS 192.168.1.20"
     assert d.render("set_line_speed", mm_s=50.0) == "SETLINESPEED 50.000"
     assert d.terminator == "\0" and d.ack_token == "IRA"
+
+
+def test_driver_and_emulator_take_the_documented_dialect_keys():
+    emulator_keys = [f.name for f in fields(itri_emulator.Dialect)]
+    assert emulator_keys == [f.name for f in fields(RasDialect)
+                             if f.name != "unreachable_error_codes"]    # the driver's reading
+    assert itri_emulator.Dialect() == itri_emulator.Dialect(
+        **{k: getattr(RasDialect(), k) for k in emulator_keys})          # the same defaults
 
 
 def test_dialect_overrides_are_checked():
@@ -188,7 +196,8 @@ def test_move_and_read_back(cell):
     target[:3, :3] = target[:3, :3] @ geometry.rot_z(math.radians(10.0))
     reached = robot.move_linear(target, SLOW)
     assert geometry.pose_distance(reached, target)[0] < 1e-2
-    assert geometry.pose_distance(world.reported_pose(), target)[0] < 1e-2
+    dist_mm, dist_rad = geometry.pose_distance(world.reported_pose(), target)
+    assert dist_mm < 1e-2 and dist_rad < 1e-4      # both ends read the Euler angles alike
     assert "MOVJ" not in verbs(emulator)
 
 
@@ -356,8 +365,10 @@ def test_safety_gate_refuses_before_any_command(cell, target_of):
 def test_dialect_variants_end_to_end(world, dialect):
     with start(world, dialect=dialect) as emu, robot_for(emu, dialect=dialect) as r:
         target = offset(r.flange_pose(), dx=-20.0, dz=10.0)
+        target[:3, :3] = target[:3, :3] @ geometry.rot_z(math.radians(10.0))
         r.move_linear(target, SLOW)
-        assert geometry.pose_distance(world.reported_pose(), target)[0] < 1e-2
+        dist_mm, dist_rad = geometry.pose_distance(world.reported_pose(), target)
+        assert dist_mm < 1e-2 and dist_rad < 1e-4
 
 
 def test_serial_path_over_a_pseudo_terminal(world):

@@ -193,7 +193,8 @@ def test_move_and_read_back(robot, world):
     target[:3, :3] = target[:3, :3] @ geometry.rot_z(math.radians(10.0))
     reached = robot.move_linear(target, SLOW)
     assert geometry.pose_distance(reached, target)[0] < 1e-3
-    assert geometry.pose_distance(world.reported_pose(), target)[0] < 1e-3
+    dist_mm, dist_rad = geometry.pose_distance(world.reported_pose(), target)
+    assert dist_mm < 1e-3 and dist_rad < 1e-6      # both ends read the rotation alike
     assert world.moves == 1
 
 
@@ -212,9 +213,11 @@ def test_encodings_end_to_end(world, options):
     with start(world, **options) as emu:
         with robot_for(emu) as r:
             target = offset(r.flange_pose(), dx=-30.0, dz=15.0)
+            target[:3, :3] = target[:3, :3] @ geometry.rot_z(math.radians(10.0))
             r.move_linear(target, SLOW)
-            tol = 0.1 if emu.map.encoding == "int16" else 1e-3
-            assert geometry.pose_distance(world.reported_pose(), target)[0] < tol
+            tol_mm, tol_rad = (0.1, 1e-3) if emu.map.encoding == "int16" else (1e-3, 1e-6)
+            dist_mm, dist_rad = geometry.pose_distance(world.reported_pose(), target)
+            assert dist_mm < tol_mm and dist_rad < tol_rad
 
 
 def test_stop_from_another_thread_halts_mid_move(world):
