@@ -84,8 +84,14 @@ def test_paper_table2_scene():
 def test_default_scene():
     scene = default_scene()
     _, robot, camera = cell(scene)
-    pos, ang = errors(calibrate(robot, camera, scene.work_object_spec()), scene)
+    run = ImprovedRun(robot, camera, scene.work_object_spec(), CalibrationParams(), None, None,
+                      None)
+    declared = set(vars(run))
+    pos, ang = errors(run.run(), scene)
     assert pos < 0.12 and ang < 0.08
+    assert set(vars(run)) == declared          # the run's state is what __init__ declares
+    assert [type(r).__name__ for r in (run.orientation, run.tcp, run.second, run.points)] == [
+        "OrientationResult", "VirtualTcpResult", "SecondViewResult", "PointsResult"]
 
 
 def test_extra_points_are_fitted_by_least_squares_with_residuals():
@@ -110,7 +116,7 @@ def test_a_cached_camera_calibration_skips_the_camera_steps():
     rec = Recorder()
     again = calibrate(robot, camera, scene.work_object_spec(),
                       camera_calibration=first.camera_calibration, observer=rec)
-    assert rec.transitions[0] == ("IDLE", "POINTS")
+    assert rec.transitions[:2] == [("IDLE", "CAMERA_CHECK"), ("CAMERA_CHECK", "POINTS")]
     assert again.stats.robot_time_s < 0.7 * first.stats.robot_time_s
     pos, ang = errors(again, scene)
     assert pos < 0.12 and ang < 0.08
@@ -129,28 +135,28 @@ def step_run(scene):
 def test_camera_orientation_alone_finds_the_line_of_sight_and_scale():
     scene = random_scenes.random_scene(13)
     run, anchor = step_run(scene)
-    run.camera_orientation()
+    o = run.camera_orientation()
     cam = scene.camera
-    u, v = run.target
+    u, v = o.target_px
     ray = np.array([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, 1.0])
     ray_flange = cam.flange_T_camera[:3, :3] @ (ray / np.linalg.norm(ray))
-    assert math.degrees(math.acos(ray_flange @ run.flange_R_camera[:, 2])) < 0.2
+    assert math.degrees(math.acos(ray_flange @ o.flange_R_camera[:, 2])) < 0.2
     distance = np.linalg.norm(geometry.transform_points(
-        geometry.invert(run.p0 @ cam.flange_T_camera), anchor))
-    assert run.scale == pytest.approx(cam.fx / distance, rel=0.01)
-    assert run.depth_mm == pytest.approx(distance, rel=0.15)   # from q: noisy, a correction only
+        geometry.invert(o.view1_pose @ cam.flange_T_camera), anchor))
+    assert o.scale_px_per_mm == pytest.approx(cam.fx / distance, rel=0.01)
+    assert o.depth_mm == pytest.approx(distance, rel=0.15)   # from q: noisy, a correction only
     assert run.stats.moves == 6
 
 
 def test_virtual_tcp_and_second_view_find_the_anchor_on_the_line_of_sight():
     run, anchor = step_run(random_scenes.random_scene(13))
-    run.camera_orientation()
-    run.virtual_tcp()
-    run.second_view()
-    assert np.linalg.norm(run.anchor - anchor) < 0.1
+    o = run.camera_orientation()
+    second = run.second_view(o, run.virtual_tcp(o))
+    assert np.linalg.norm(second.base_p_anchor - anchor) < 0.1
+    assert second.anchor_point == "origin"
     # the virtual TCP is the anchor's flange position at the first view
-    in_flange = geometry.transform_points(geometry.invert(run.p0), anchor)
-    assert np.linalg.norm(run.vtcp - in_flange) < 0.1
+    in_flange = geometry.transform_points(geometry.invert(o.view1_pose), anchor)
+    assert np.linalg.norm(second.flange_p_vtcp - in_flange) < 0.1
 
 
 def test_abort_stops_between_moves():

@@ -20,6 +20,7 @@ class CalState(str, enum.Enum):
     CAMERA_ORIENTATION = "CAMERA_ORIENTATION"   # paper II-A
     VIRTUAL_TCP = "VIRTUAL_TCP"                 # paper II-B 1-4
     SECOND_VIEW = "SECOND_VIEW"                 # paper II-B 5
+    CAMERA_CHECK = "CAMERA_CHECK"               # a cached camera calibration, checked first
     POINTS = "POINTS"                           # paper II-C, II-D
     FRAME = "FRAME"                             # paper II-E
     DONE = "DONE"
@@ -29,7 +30,8 @@ class CalState(str, enum.Enum):
 
 class CalEvent(str, enum.Enum):
     START = "START"                       # no camera calibration yet: begin with step A
-    START_WITH_CAMERA = "START_WITH_CAMERA"  # cached camera calibration: go to the points
+    START_WITH_CAMERA = "START_WITH_CAMERA"  # cached camera calibration: check it first
+    CAMERA_MOVED = "CAMERA_MOVED"         # the cached camera model no longer fits: redo A-C
     STEP_DONE = "STEP_DONE"
     FAIL = "FAIL"
     ABORT = "ABORT"
@@ -37,11 +39,13 @@ class CalEvent(str, enum.Enum):
 
 FINAL_STATES: Final = frozenset({CalState.DONE, CalState.FAILED, CalState.ABORTED})
 WORKING_STATES: Final = (CalState.CAMERA_ORIENTATION, CalState.VIRTUAL_TCP, CalState.SECOND_VIEW,
-                         CalState.POINTS, CalState.FRAME)
+                         CalState.CAMERA_CHECK, CalState.POINTS, CalState.FRAME)
 
 TRANSITIONS: Final[Mapping[tuple[CalState, CalEvent], CalState]] = {
     (CalState.IDLE, CalEvent.START): CalState.CAMERA_ORIENTATION,
-    (CalState.IDLE, CalEvent.START_WITH_CAMERA): CalState.POINTS,
+    (CalState.IDLE, CalEvent.START_WITH_CAMERA): CalState.CAMERA_CHECK,
+    (CalState.CAMERA_CHECK, CalEvent.STEP_DONE): CalState.POINTS,
+    (CalState.CAMERA_CHECK, CalEvent.CAMERA_MOVED): CalState.CAMERA_ORIENTATION,
     (CalState.CAMERA_ORIENTATION, CalEvent.STEP_DONE): CalState.VIRTUAL_TCP,
     (CalState.VIRTUAL_TCP, CalEvent.STEP_DONE): CalState.SECOND_VIEW,
     (CalState.SECOND_VIEW, CalEvent.STEP_DONE): CalState.POINTS,
@@ -51,12 +55,14 @@ TRANSITIONS: Final[Mapping[tuple[CalState, CalEvent], CalState]] = {
     (CalState.CAMERA_ORIENTATION, CalEvent.FAIL): CalState.FAILED,
     (CalState.VIRTUAL_TCP, CalEvent.FAIL): CalState.FAILED,
     (CalState.SECOND_VIEW, CalEvent.FAIL): CalState.FAILED,
+    (CalState.CAMERA_CHECK, CalEvent.FAIL): CalState.FAILED,
     (CalState.POINTS, CalEvent.FAIL): CalState.FAILED,
     (CalState.FRAME, CalEvent.FAIL): CalState.FAILED,
     (CalState.IDLE, CalEvent.ABORT): CalState.ABORTED,
     (CalState.CAMERA_ORIENTATION, CalEvent.ABORT): CalState.ABORTED,
     (CalState.VIRTUAL_TCP, CalEvent.ABORT): CalState.ABORTED,
     (CalState.SECOND_VIEW, CalEvent.ABORT): CalState.ABORTED,
+    (CalState.CAMERA_CHECK, CalEvent.ABORT): CalState.ABORTED,
     (CalState.POINTS, CalEvent.ABORT): CalState.ABORTED,
     (CalState.FRAME, CalEvent.ABORT): CalState.ABORTED,
 }

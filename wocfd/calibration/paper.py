@@ -18,47 +18,80 @@ takes it from CAD or an on-site measurement).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 import numpy as np
 
 from .. import geometry
 from . import steps
-from .engine import ImprovedRun, RunBase, predicted_frame
-from .machine import CalEvent
+from .machine import CalEvent, CalState
 from .model import CalibrationResult, CameraCalibration
+from .run import PROBE_ANGLE_RAD, RunBase, Step, predicted_frame
 
 
 class PaperRun(RunBase):
-    STEP_MM = 20.0
-    CIRCLE_ANGLE = math.radians(60.0)
+    STEP_MM = 20.0                       # the paper's one-sided camera-orientation move
+    CIRCLE_ANGLE = math.radians(60.0)    # its circle: 0, +60, -60 deg
     CENTRE_TOL_PX = 1.0
     MAX_ROUNDS = 10
     SERVO_TOL_PX = 0.5
     MAX_SWITCHES = 60
     MAX_MOVES_PER_VIEW = 6
+    CIRCLE_GATE_PX = 200.0               # the feature at the circle's start, then on its arc
+    ARC_GATE_PX = 400.0
+    SERVO_GATE_PX = 120.0
 
-    def _procedure(self) -> CalibrationResult:
-        self.machine.fire(CalEvent.START, f"work object {self.wobj.id} ({self.wobj.name}), "
-                                          "the paper's procedure")
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.scale = math.nan
+        self.base_R_camera: np.ndarray | None = None
+        self.flange_R_camera: np.ndarray | None = None
+        self.p0: np.ndarray | None = None
+        self.u0: np.ndarray | None = None
+        self.target: np.ndarray | None = None
+        self.vtcp: np.ndarray | None = None
+        self.flange_T_view2: np.ndarray | None = None
+        self.points: dict[str, np.ndarray] = {}
+
+    def _start(self) -> tuple[CalEvent, str]:
+        return CalEvent.START, f"work object {self.wobj.id} ({self.wobj.name}), the paper's procedure"
+
+    def _steps(self) -> Mapping[CalState, Step]:
+        return {CalState.CAMERA_ORIENTATION: self._step_orientation,
+                CalState.VIRTUAL_TCP: self._step_virtual_tcp,
+                CalState.SECOND_VIEW: self._step_second_view,
+                CalState.POINTS: self._step_points,
+                CalState.FRAME: self._step_frame}
+
+    def _step_orientation(self) -> str:
         self.camera_orientation()
-        self.machine.fire(CalEvent.STEP_DONE, f"scale {self.scale:.3f} px/mm")
+        return f"scale {self.scale:.3f} px/mm"
+
+    def _step_virtual_tcp(self) -> str:
         self.virtual_tcp()
-        self.machine.fire(CalEvent.STEP_DONE, f"virtual TCP {np.round(self.vtcp, 2).tolist()} mm")
+        return f"virtual TCP {np.round(self.vtcp, 2).tolist()} mm"
+
+    def _step_second_view(self) -> str:
         self.flange_T_view2 = geometry.rotation_about_point(self.vtcp, [0.0, 0.0, 1.0], math.pi)
-        self.machine.fire(CalEvent.STEP_DONE, "view 2: 180 deg about the flange z axis")
-        points = self.measure_points()
-        self.machine.fire(CalEvent.STEP_DONE, "3 points measured")
+        return "view 2: 180 deg about the flange z axis"
+
+    def _step_points(self) -> str:
+        self.points = self.measure_points()
+        return "3 points measured"
+
+    def _step_frame(self) -> str:
+        points = self.points
         nominal = np.array([p.nominal_mm for p in self.wobj.points[:3]])
         measured = np.array([points[p.name] for p in self.wobj.points[:3]])
         frame, residuals = steps.fit_work_object_frame(nominal, measured, True)
-        self.machine.fire(CalEvent.STEP_DONE, "three-point frame")
         cal = CameraCalibration(self.flange_R_camera, self.scale, self.vtcp, self.flange_T_view2,
                                 (float(self.target[0]), float(self.target[1])),
                                 tuple(int(v) for v in self.image_size))
-        return CalibrationResult(
+        self.result = CalibrationResult(
             work_object=self.wobj.name, base_T_wobj=frame, points_mm=points,
             residuals_mm={k: 0.0 for k in points}, residual_mm=0.0, uncertainty_mm=float("nan"),
             uncertainty_rad=float("nan"), stats=self.stats, camera_calibration=cal)
+        return "three-point frame"
 
     # A
     def camera_orientation(self) -> None:
@@ -74,7 +107,7 @@ class PaperRun(RunBase):
             t = p0.copy()
             t[:3, 3] += self.STEP_MM * np.eye(3)[k]
             self.move_to(t, "a camera-orientation move")
-            shifts.append(self.look("the feature", predicted=u0, gate_px=0.45 * min(self.image_size))
+            shifts.append(self.look("the feature", predicted=u0, gate_px=self.probe_gate())
                           - u0)
         self.move_to(p0, "back to the start")
         jac = np.column_stack(shifts) / self.STEP_MM
@@ -92,10 +125,10 @@ class PaperRun(RunBase):
     def virtual_tcp(self) -> None:
         axis = self.flange_R_camera[:, 2] / np.linalg.norm(self.flange_R_camera[:, 2])
         # The rough start value of B, as the improved procedure finds it.
-        probe = self.p0 @ geometry.rotation_about_point(np.zeros(3), axis, ImprovedRun.PROBE_ANGLE)
+        probe = self.p0 @ geometry.rotation_about_point(np.zeros(3), axis, PROBE_ANGLE_RAD)
         self.move_to(probe, "the TCP estimate probe")
-        e = self.look("the feature", predicted=self.u0, gate_px=0.45 * min(self.image_size))
-        lateral = steps.vtcp_lateral_from_rotation(np.zeros(2), (e - self.u0), ImprovedRun.PROBE_ANGLE,
+        e = self.look("the feature", predicted=self.u0, gate_px=self.probe_gate())
+        lateral = steps.vtcp_lateral_from_rotation(np.zeros(2), (e - self.u0), PROBE_ANGLE_RAD,
                                                    self.scale)
         # the feature sits at u0, not at the centre: its lateral position relative to the ray of
         # the centre is (u0 - c) / s
@@ -108,11 +141,11 @@ class PaperRun(RunBase):
         b = self.flange_R_camera[:, :2] @ lateral + axis * depth
         self.move_to(self.p0, "back to the start")
         for _ in range(self.MAX_ROUNDS):
-            positions = [self.look("the feature", predicted=self.u0, gate_px=200.0)]
+            positions = [self.look("the feature", predicted=self.u0, gate_px=self.CIRCLE_GATE_PX)]
             for angle in (self.CIRCLE_ANGLE, -self.CIRCLE_ANGLE):
                 self.move_to(self.p0 @ geometry.rotation_about_point(b, axis, angle),
                              "a virtual-TCP rotation")
-                positions.append(self.look("the feature", predicted=positions[0], gate_px=400.0))
+                positions.append(self.look("the feature", predicted=positions[0], gate_px=self.ARC_GATE_PX))
                 self.move_to(self.p0, "back to the start")
             try:
                 centre = steps.circumcentre(*positions)
@@ -169,7 +202,7 @@ class PaperRun(RunBase):
         was centred already."""
         first = True
         for _ in range(self.MAX_MOVES_PER_VIEW):
-            e = self.look(f"point {name}", predicted=self.target, gate_px=120.0) - self.target
+            e = self.look(f"point {name}", predicted=self.target, gate_px=self.SERVO_GATE_PX) - self.target
             if np.linalg.norm(e) < self.SERVO_TOL_PX:
                 return first
             first = False

@@ -51,14 +51,6 @@ def central_difference_jacobian(step_mm: float, directions: np.ndarray, u_zero: 
     return columns @ np.linalg.inv(dirs.T), q
 
 
-def jacobian_from_moves(displacements_mm: np.ndarray, pixel_shifts: np.ndarray) -> np.ndarray:
-    """Least-squares ``J`` (2x3) with ``pixel_shift ~= J @ displacement`` for any >= 3
-    independent flange translations (base frame)."""
-    d = np.asarray(displacements_mm, dtype=float)
-    e = np.asarray(pixel_shifts, dtype=float)
-    return e.T @ d @ np.linalg.inv(d.T @ d)
-
-
 @dataclass(frozen=True)
 class CameraOrientation:
     """Result of step A: camera axes in the base frame (columns), px/mm at the feature's depth."""
