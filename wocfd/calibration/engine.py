@@ -26,6 +26,7 @@ import dataclasses
 import logging
 import math
 import threading
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
@@ -34,7 +35,8 @@ import numpy as np
 from .. import geometry
 from ..errors import CalibrationError, UnreachableError
 from ..plugins import Camera, Robot
-from . import steps
+from . import identity, steps
+from .identity import Appearance
 from .machine import CalEvent, CalState
 from .model import (CalibrationObserver, CalibrationParams, CalibrationResult, CameraCalibration,
                     DesignatedPoint, WorkObjectSpec)
@@ -68,6 +70,8 @@ MIN_SERVO_GATE_PX = 40.0
 SECOND_VIEW_GATE_FACTOR = 2.0
 #: the anchor is a designated point when it lies this close to that point's nominal position
 ANCHOR_IDENTITY_MM = 30.0
+#: two detections this close (px) are the same cusp
+ANCHOR_SAME_PX = 4.0
 #: anchor images closer than this to the target pixel also count as that point's observations
 ANCHOR_REUSE_PX = 4.0
 #: sigma (mm) of a point's prediction while only one view has seen it
@@ -76,6 +80,9 @@ POINT_PRIOR_SIGMA_MM = 10.0
 #: repeatability (mm)
 PIXEL_SIGMA_PX = 0.1
 ROBOT_SIGMA_MM = 0.02
+#: a region of interest reaches this far (px) past the identity gate, so that a vertex at its
+#: edge still has the first ~30 px of each leg inside it
+ROI_LEG_MARGIN_PX = 60.0
 #: a flange orientation this far (rad) from view 1 is view 2
 VIEW_MATCH_RAD = 1e-3
 #: where each step starts on the progress bar
@@ -111,6 +118,7 @@ class OrientationResult:
     depth_mm: float | None
     camera: steps.LocalCamera
     view1_pose: np.ndarray
+    other_cusps_px: tuple[np.ndarray, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -185,10 +193,21 @@ class _PointTrack:
     views: list[int] = field(default_factory=list)
     estimate: np.ndarray | None = None
     residual_px: float = 0.0
+    appearance: dict[int, Appearance] = field(default_factory=dict)
 
     def frozen(self) -> MeasuredPoint:
         return MeasuredPoint(self.point, tuple(self.observations), tuple(self.views),
                              np.array(self.estimate), self.residual_px)
+
+
+class AmbiguousPoint(CalibrationError):
+    """More than one cusp fits a designated point (the run may measure other points first and
+    let the part's geometry decide)."""
+
+    def __init__(self, step: str, point: str, rival_mm: float):
+        self.point = point
+        self.rival_mm = rival_mm
+        super().__init__(step, f"{point} ambiguous: a second cusp {rival_mm:.0f} mm away fits too")
 
 
 def offset_weights(offsets) -> np.ndarray:
@@ -218,6 +237,7 @@ class ImprovedRun(RunBase):
         self.anchor_obs: list[tuple[steps.Observation, int]] = []   # (image, view) of the anchor
         self.view2_options: list[np.ndarray] = []     # view-2 transforms not yet found unreachable
         self.view = 1                                 # the view the robot is in
+        self.first_image: np.ndarray | None = None    # the anchor's first image
 
     def _start(self) -> tuple[CalEvent, str]:
         if self.cached is None:
@@ -284,7 +304,13 @@ class ImprovedRun(RunBase):
                                                    depth_mm)
         self.anchor_obs.append((steps.Observation(p0, u0 - target), 1))
         return OrientationResult(target, orient.scale_px_per_mm, flange_R_camera, depth_mm, cam,
-                                 p0)
+                                 p0, self._other_cusps(u0))
+
+    def _other_cusps(self, anchor_px: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Every cusp in the first image but the anchor (px): rivals for its identity."""
+        found = self.detect(self.first_image, None)
+        return tuple(np.array([d.u, d.v]) for d in found
+                     if math.hypot(d.u - anchor_px[0], d.v - anchor_px[1]) > ANCHOR_SAME_PX)
 
     def _find_anchor(self) -> np.ndarray:
         """The first image of a cusp: from the search pose, else from where the robot is; with
@@ -293,10 +319,10 @@ class ImprovedRun(RunBase):
         along the flange axis; a taught search pose is better)."""
         if self.wobj.search_pose is not None:
             self.move_to(self.wobj.search_pose, "the search pose")
-            return self.look("the anchor feature")
+            return self._look_first()
         start = self.current_pose().copy()
         try:
-            return self.look("the anchor feature")
+            return self._look_first()
         except CalibrationError as err:
             origin = geometry.transform_points(self.wobj.nominal_base_T_wobj,
                                                self.wobj.points[0].nominal_mm)
@@ -306,11 +332,15 @@ class ImprovedRun(RunBase):
                      self.wobj.standoff_mm)
             self.move_to(above, "the stand-off pose above the nominal origin")
             try:
-                return self.look("the anchor feature")
+                return self._look_first()
             except CalibrationError as again:
                 raise self.fail(f"no cusp in view from the start pose nor {self.wobj.standoff_mm:.0f}"
                                 " mm above the nominal origin; teach a search_pose for this work "
                                 "object") from again
+
+    def _look_first(self) -> np.ndarray:
+        pixel, _, self.first_image = self.look_detection("the anchor feature")
+        return pixel
 
     def _jacobian_at(self, p0: np.ndarray, u0: np.ndarray):
         """Central differences of +-d flange translations along base x, y, z around ``p0``."""
@@ -433,7 +463,8 @@ class ImprovedRun(RunBase):
         self.model = dataclasses.replace(self.model, flange_p_vtcp=vtcp,
                                          flange_T_view2=self.view2_options[0])
         self.view = 2
-        return SecondViewResult(self.model.flange_T_view2, vtcp, anchor, self._identify_anchor(anchor))
+        return SecondViewResult(self.model.flange_T_view2, vtcp, anchor,
+                                self._identify_anchor(o, anchor))
 
     def _choose_second_view(self) -> None:
         p, m = self.params, self.model
@@ -476,15 +507,28 @@ class ImprovedRun(RunBase):
         return self.model.pose_for(
             geometry.transform_points(view2_pose, self.model.flange_p_vtcp), 1)
 
-    def _identify_anchor(self, anchor: np.ndarray) -> str | None:
-        """Which designated point the anchor is, from its measured position."""
-        nominal = self.wobj.nominal_base_T_wobj
-        best, best_d = None, math.inf
+    def _identify_anchor(self, o: OrientationResult, anchor: np.ndarray) -> str | None:
+        """Which designated point the anchor is: the one whose nominal position it is within
+        the prediction radius of, provided no other cusp of the first image is too (a rival's
+        position from its image offset, at the anchor's depth). None: measure every point."""
+        p, nominal = self.params, self.wobj.nominal_base_T_wobj
+        base_R_camera = o.view1_pose[:3, :3] @ o.flange_R_camera
+        rivals = [anchor + base_R_camera[:, :2] @ ((px - o.target_px) / o.scale_px_per_mm)
+                  for px in o.other_cusps_px]
+        fits = []
         for point in self.wobj.points:
-            d = float(np.linalg.norm(geometry.transform_points(nominal, point.nominal_mm) - anchor))
-            if d < best_d:
-                best, best_d = point, d
-        return best.name if best is not None and best_d < ANCHOR_IDENTITY_MM else None
+            where = geometry.transform_points(nominal, point.nominal_mm)
+            radius = min(ANCHOR_IDENTITY_MM, identity.prediction_radius_mm(
+                point.nominal_mm, [], p.nominal_error_mm, p.nominal_error_rad, p.nominal_tilt_rad))
+            if np.linalg.norm(anchor - where) <= radius:
+                close = [float(np.linalg.norm(r - anchor)) for r in rivals
+                         if np.linalg.norm(r - where) <= radius]
+                if close:
+                    log.info("the anchor may be %s, but a second cusp %.0f mm away may be too: "
+                             "measuring every point", point.name, min(close))
+                    return None
+                fits.append(point.name)
+        return fits[0] if len(fits) == 1 else None
 
     def use_cached_camera(self) -> CameraModel:
         """Steps A-C from a cached camera calibration. View 1 takes the search pose's orientation,
@@ -533,16 +577,29 @@ class ImprovedRun(RunBase):
         return tracks
 
     def measure_points(self) -> PointsResult:
+        """Each point in turn, nearest first. A point that more than one cusp fits waits until
+        the others are measured (their geometry narrows where it can be); when no point can be
+        measured unambiguously the run fails naming the first."""
         remaining = self._tracks()
         done: list[_PointTrack] = []
         total = len(remaining)
+        waiting: list[tuple[_PointTrack, AmbiguousPoint]] = []
         while remaining:
             track = self._next_track(remaining, done)
             remaining.remove(track)
             self.progress(PROGRESS[CalState.POINTS] + POINTS_PROGRESS_SPAN * len(done) / total,
                           f"point {track.point.name}")
-            self._servo_point(track, done)
+            try:
+                self._servo_point(track, done)
+            except AmbiguousPoint as err:
+                log.info("%s; measuring the other points first", err.reason)
+                waiting.append((_PointTrack(track.point), err))
+                if not remaining:
+                    raise waiting[0][1]
+                continue
             done.append(track)
+            remaining += [t for t, _ in waiting]        # more geometry known: try them again
+            waiting = []
         order = {p.name: i for i, p in enumerate(self.wobj.points)}
         done.sort(key=lambda t: order[t.point.name])
         return PointsResult(tuple(t.frozen() for t in done))
@@ -564,6 +621,10 @@ class ImprovedRun(RunBase):
     def _servo_point(self, track: _PointTrack, done: list[_PointTrack]) -> None:
         p, m = self.params, self.model
         estimate = self._predict_point(track, done)
+        predicted = estimate.copy()
+        radius = identity.prediction_radius_mm(
+            track.point.nominal_mm, [t.point.nominal_mm for t in done], p.nominal_error_mm,
+            p.nominal_error_rad, p.nominal_tilt_rad)
         good = {1: False, 2: False}
         for obs, view in zip(track.observations, track.views):
             if np.linalg.norm(obs.offset_px) < p.servo_tolerance_px:
@@ -584,8 +645,8 @@ class ImprovedRun(RunBase):
             moves += 1
             self.view = view
             self.stats.servo_iterations += 1
-            e = self.look(f"point {track.point.name}", predicted=m.target_px,
-                          gate_px=gate) - m.target_px
+            e = self._look_point(track, done, view, estimate, predicted,
+                                 max(radius, gate / m.scale_px_per_mm))
             track.observations.append(steps.Observation(self.pose.copy(), e))
             track.views.append(view)
             if np.linalg.norm(e) < p.servo_tolerance_px:
@@ -596,6 +657,84 @@ class ImprovedRun(RunBase):
                 track.observations, m.flange_p_vtcp, m.camera,
                 weights=offset_weights([o.offset_px for o in track.observations]), prior=prior)
         track.estimate = estimate
+
+    def _look_point(self, track: _PointTrack, done: list[_PointTrack], view: int,
+                    estimate: np.ndarray, predicted: np.ndarray, radius_mm: float) -> np.ndarray:
+        """Grab a frame, detect every cusp that could be the point, keep the one that is (see
+        wocfd.calibration.identity); its offset from the target pixel (px).
+
+        :raises AmbiguousPoint: when more than one cusp fits
+        :raises CalibrationError: when none does, naming why the nearest does not"""
+        m = self.model
+        frame = self.grab()
+        w1 = time.perf_counter()
+        chosen = None
+        try:
+            half = radius_mm * m.scale_px_per_mm + ROI_LEG_MARGIN_PX
+            u, v = m.target_px
+            roi = (int(math.floor(u - half)), int(math.floor(v - half)),
+                   int(2 * half) + 1, int(2 * half) + 1)
+            found = self.detect(frame.image, roi)
+            chosen, offset = self._choose(track, done, view, found, estimate, predicted,
+                                          radius_mm)
+        finally:
+            self.stats.vision_time_s += time.perf_counter() - w1
+            self.stats.images += 1
+            self._notify("on_image", frame.image, frame.stamp, chosen,
+                         f"point {track.point.name}")
+        track.appearance.setdefault(view, Appearance.of(chosen))
+        return offset
+
+    def _choose(self, track: _PointTrack, done: list[_PointTrack], view: int, found,
+                estimate: np.ndarray, predicted: np.ndarray, radius_mm: float):
+        m, name = self.model, track.point.name
+        measured = [(t.point.name, t.point.nominal_mm, t.estimate) for t in done]
+        fits, rejected = [], []
+        for det in found:
+            e = np.array([det.u, det.v]) - m.target_px
+            obs = track.observations + [steps.Observation(self.pose.copy(), e)]
+            both = {1, 2} <= set(track.views) | {view}
+            x, _ = steps.triangulate(obs, m.flange_p_vtcp, m.camera,
+                                     weights=offset_weights([o.offset_px for o in obs]),
+                                     prior=None if both else (estimate, POINT_PRIOR_SIGMA_MM))
+            why = []
+            d_pred = float(np.linalg.norm(x - predicted))
+            if d_pred > radius_mm:
+                why.append(f"{d_pred:.1f} mm from where {name} is predicted (gate "
+                           f"{radius_mm:.1f} mm)")
+            if track.observations:
+                j = steps.point_jacobian(self.pose[:3, :3], m.camera)
+                ray = float(np.linalg.norm(
+                    j @ (x - geometry.transform_points(self.pose, m.flange_p_vtcp)) - e))
+                limit = identity.RAY_FIT_PX + identity.RAY_FIT_FRACTION * float(np.linalg.norm(e))
+                if ray > limit:
+                    why.append(f"off the rays of {name}'s earlier images by {ray:.1f} px")
+            slack = identity.TWO_VIEW_DISTANCE_SLACK_MM if both else \
+                identity.SINGLE_VIEW_DISTANCE_SLACK_MM + \
+                identity.SINGLE_VIEW_DISTANCE_FRACTION * radius_mm
+            misfit, other = identity.distance_misfit_mm(x, track.point.nominal_mm, measured)
+            if misfit > slack:
+                why.append(f"its distance to {other} is {misfit:.1f} mm off the part's (either "
+                           f"that is not {name} or the cusp measured as {other} is not {other})")
+            ref = track.appearance.get(view)
+            if ref is not None and not ref.matches(Appearance.of(det)):
+                d_open, d_bis = ref.misfit(Appearance.of(det))
+                why.append(f"it looks different (opening {math.degrees(d_open):.0f} deg, "
+                           f"bisector {math.degrees(d_bis):.0f} deg off)")
+            (rejected if why else fits).append((det, e, x, why))
+        if len(fits) > 1:
+            fits.sort(key=lambda c: float(np.linalg.norm(c[2] - predicted)))
+            raise AmbiguousPoint(self.machine.state.value, name,
+                                 float(np.linalg.norm(fits[1][2] - fits[0][2])))
+        if not fits:
+            if not rejected:
+                raise self.fail(f"feature lost while looking for point {name}: no cusp within "
+                                f"{radius_mm:.0f} mm of where it is predicted")
+            det, e, x, why = min(rejected, key=lambda c: float(np.linalg.norm(c[2] - predicted)))
+            raise self.fail(f"no cusp fits point {name}: the nearest of {len(found)} is "
+                            + "; ".join(why))
+        det, e, _, _ = fits[0]
+        return det, e
 
     # --- E --------------------------------------------------------------------------------
     def fit_frame(self) -> CalibrationResult:

@@ -60,6 +60,24 @@ class WorkObjectSpec:
 
 
 @dataclass(frozen=True)
+class AcceptanceGates:
+    """What a result must meet to replace the stored one (defaults: what a machining cell
+    accepts for a fixture frame). Angles in radians (``max_uncertainty_deg`` in a config)."""
+
+    #: the 95 % bound of the frame's position
+    max_uncertainty_mm: float = 0.3
+    #: the 95 % bound of the frame's orientation
+    max_uncertainty_rad: float = math.radians(0.15)
+    #: the rms residual of the points against the fitted frame (four or more points)
+    max_residual_mm: float = 0.3
+
+    def __post_init__(self):
+        for name in ("max_uncertainty_mm", "max_uncertainty_rad", "max_residual_mm"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
 class CalibrationParams:
     """Tuning of the calibration. Defaults are what the benchmark in docs/benchmarks.md measured.
 
@@ -87,8 +105,30 @@ class CalibrationParams:
     speed_mm_s: float | None = None
     speed_rad_s: float | None = None
     #: how far (mm at the part) a detection may lie from its prediction and still be the
-    #: intended feature
+    #: intended feature, at least
     feature_gate_mm: float = 20.0
+    #: how far the nominal pose may be from the real one (position, rotation) and how far the
+    #: part may be tilted out of its nominal plane: the identity gates follow from these
+    nominal_error_mm: float = 25.0
+    nominal_error_rad: float = math.radians(8.0)
+    nominal_tilt_rad: float = math.radians(3.0)
+    #: geometric consistency: significance of the test on the points' distances, and a misfit
+    #: (mm) always accepted (a part may differ from its drawing by that much)
+    consistency_significance: float = 0.001
+    consistency_floor_mm: float = 0.2
+    #: the robot's repeatability (mm, 1 sigma per axis): the uncertainty uses this or what the
+    #: run's own images show, whichever is larger
+    robot_repeatability_mm: float = 0.02
+    #: a result is accepted only within these (``accept:`` in the config)
+    accept: AcceptanceGates = field(default_factory=lambda: AcceptanceGates())
+
+    def __post_init__(self):
+        if not 0.0 < self.consistency_significance < 0.5:
+            raise ValueError("consistency_significance must be between 0 and 0.5, got "
+                             f"{self.consistency_significance}")
+        for name in ("nominal_error_mm", "consistency_floor_mm", "robot_repeatability_mm"):
+            if getattr(self, name) < 0.0:
+                raise ValueError(f"{name} must not be negative, got {getattr(self, name)}")
 
 
 @dataclass

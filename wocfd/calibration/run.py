@@ -38,6 +38,12 @@ def locate_feature(image: np.ndarray, predicted: np.ndarray | None, gate_px: flo
                             gate_px=gate_px)
 
 
+def detect_features(image: np.ndarray, roi: tuple[int, int, int, int] | None):
+    """The vision seam for identity: every cusp whose vertex is in ``roi`` (x, y, w, h)."""
+    from .. import vision
+    return vision.detect_cusps(image, roi)
+
+
 #: a step: runs one working state and returns the reason logged with its STEP_DONE
 Step = Callable[[], str]
 
@@ -68,6 +74,7 @@ class RunBase:
         self.result: CalibrationResult | None = None
         self._io_wall = 0.0
         self.locate = locate_feature
+        self.detect = detect_features
 
     # --- running --------------------------------------------------------------------------
     def run(self) -> CalibrationResult:
