@@ -74,12 +74,16 @@ ANCHOR_IDENTITY_MM = 30.0
 ANCHOR_SAME_PX = 4.0
 #: anchor images closer than this to the target pixel also count as that point's observations
 ANCHOR_REUSE_PX = 4.0
+#: the servo stops within this many sigma of the per-image noise, when that exceeds the
+#: configured tolerance
+SERVO_NOISE_FACTOR = 3.0
 #: sigma (mm) of a point's prediction while only one view has seen it
 POINT_PRIOR_SIGMA_MM = 10.0
-#: the fixed noise model of the point covariances: detection noise (px) and robot
-#: repeatability (mm)
-PIXEL_SIGMA_PX = 0.1
-ROBOT_SIGMA_MM = 0.02
+#: the detector's own noise floor (px): what the images of a perfectly repeatable robot show
+DETECTION_FLOOR_PX = 0.03
+#: a cached camera calibration that did not record its virtual TCP's covariance: assume this
+#: (mm, 1 sigma per axis; what the benchmark's full runs measure)
+CACHED_VTCP_SIGMA_MM = 0.03
 #: a region of interest reaches this far (px) past the identity gate, so that a vertex at its
 #: edge still has the first ~30 px of each leg inside it
 ROI_LEG_MARGIN_PX = 60.0
@@ -626,8 +630,11 @@ class ImprovedRun(RunBase):
             track.point.nominal_mm, [t.point.nominal_mm for t in done], p.nominal_error_mm,
             p.nominal_error_rad, p.nominal_tilt_rad)
         good = {1: False, 2: False}
+        # A robot that repeats worse than the tolerance could never meet it: stop at a few
+        # sigma of what the images show (the least squares, not the stop, gives the point).
+        tolerance = max(p.servo_tolerance_px, SERVO_NOISE_FACTOR * self._noise_so_far(done))
         for obs, view in zip(track.observations, track.views):
-            if np.linalg.norm(obs.offset_px) < p.servo_tolerance_px:
+            if np.linalg.norm(obs.offset_px) < tolerance:
                 good[view] = True
         gate = servo_gate_px(m.scale_px_per_mm, p.feature_gate_mm)
         moves = 0
@@ -649,7 +656,7 @@ class ImprovedRun(RunBase):
                                  max(radius, gate / m.scale_px_per_mm))
             track.observations.append(steps.Observation(self.pose.copy(), e))
             track.views.append(view)
-            if np.linalg.norm(e) < p.servo_tolerance_px:
+            if np.linalg.norm(e) < tolerance:
                 good[view] = True
             prior = None if (1 in track.views and 2 in track.views) else \
                 (estimate, POINT_PRIOR_SIGMA_MM)
@@ -689,6 +696,7 @@ class ImprovedRun(RunBase):
                 estimate: np.ndarray, predicted: np.ndarray, radius_mm: float):
         m, name = self.model, track.point.name
         measured = [(t.point.name, t.point.nominal_mm, t.estimate) for t in done]
+        noise = self._noise_so_far(done)
         fits, rejected = [], []
         for det in found:
             e = np.array([det.u, det.v]) - m.target_px
@@ -706,7 +714,8 @@ class ImprovedRun(RunBase):
                 j = steps.point_jacobian(self.pose[:3, :3], m.camera)
                 ray = float(np.linalg.norm(
                     j @ (x - geometry.transform_points(self.pose, m.flange_p_vtcp)) - e))
-                limit = identity.RAY_FIT_PX + identity.RAY_FIT_FRACTION * float(np.linalg.norm(e))
+                limit = identity.RAY_FIT_PX + identity.RAY_FIT_NOISE_FACTOR * noise + \
+                    identity.RAY_FIT_FRACTION * float(np.linalg.norm(e))
                 if ray > limit:
                     why.append(f"off the rays of {name}'s earlier images by {ray:.1f} px")
             slack = identity.TWO_VIEW_DISTANCE_SLACK_MM if both else \
@@ -738,26 +747,138 @@ class ImprovedRun(RunBase):
 
     # --- E --------------------------------------------------------------------------------
     def fit_frame(self) -> CalibrationResult:
-        points, m = self.points.points, self.model
+        """The frame, its consistency with the part, its 95 % bound from this run's evidence,
+        and the acceptance gates.
+
+        :raises CalibrationError: the points do not fit the part's geometry, or the result
+            misses a gate (the numbers are in the message)"""
+        p, m = self.params, self.model
+        points = self.points.points
+        names = [t.point.name for t in points]
         nominal = np.array([t.point.nominal_mm for t in points])
         measured = np.array([t.estimate for t in points])
         three = len(points) == 3
         frame, residuals = steps.fit_work_object_frame(nominal, measured, three)
         res = np.linalg.norm(residuals, axis=1)
-        covs = [steps.point_covariance(list(t.observations), m.camera, PIXEL_SIGMA_PX,
-                                       ROBOT_SIGMA_MM) for t in points]
-        unc_mm, unc_rad = steps.frame_uncertainty(nominal, measured, covs, three)
+        noise = self._pixel_noise(points)
+        infos = [steps.point_information(list(t.observations), m.camera,
+                                         unit_weights(t.observations)) for t in points]
+        covs = [noise["sigma_px"] ** 2 * cov for cov, _ in infos]
+        consistency = identity.check_consistency(names, nominal, measured, covs,
+                                                 p.consistency_significance,
+                                                 p.consistency_floor_mm)
+        if not consistency.ok:
+            raise self.fail(self._inconsistency_message(consistency))
+        inflation = max(1.0, consistency.raw_statistic / max(1, consistency.pairs))
+        if not three:
+            chi2 = sum(float(r @ np.linalg.solve(c, r)) for r, c in zip(residuals, covs))
+            inflation = max(inflation, chi2 / (3 * len(points) - 6))
+        vtcp_cov = self._vtcp_covariance(noise["sigma_px"])
+        unc_mm, unc_rad = steps.frame_uncertainty(
+            nominal, measured, [inflation * c for c in covs], three,
+            shared=[g for _, g in infos], shared_covariance=vtcp_cov)
+        residual_mm = float(np.sqrt(np.mean(res ** 2))) if not three else 0.0
+        self._check_gates(unc_mm, unc_rad, residual_mm, len(points))
         cal = CameraCalibration(
             flange_R_camera=m.flange_R_camera, scale_px_per_mm=m.scale_px_per_mm,
             flange_p_vtcp=m.flange_p_vtcp, flange_T_view2=m.flange_T_view2,
             jacobian_px_per_mm=m.camera.jacobian, view1_base_R_flange=m.view1_base_R_flange,
             target_px=(float(m.target_px[0]), float(m.target_px[1])),
             image_size=tuple(int(v) for v in self.image_size),
-            quality={"depth_mm": float(m.depth_mm or 0.0)})
+            quality={"depth_mm": float(m.depth_mm or 0.0), **_vtcp_cov_keys(vtcp_cov)})
+        quality = {"pixel_sigma_px": noise["sigma_px"], "pixel_sigma_seen_px": noise["seen_px"],
+                   "pixel_sigma_prior_px": noise["prior_px"], "residual_dof": noise["dof"],
+                   "vtcp_sigma_mm": float(math.sqrt(max(0.0, np.trace(vtcp_cov)))),
+                   "consistency_statistic": consistency.statistic,
+                   "consistency_threshold": consistency.threshold,
+                   "distance_misfit_mm": consistency.misfit_mm, "inflation": inflation}
         return CalibrationResult(
             work_object=self.wobj.name, base_T_wobj=frame,
             points_mm={t.point.name: t.estimate for t in points},
             residuals_mm={t.point.name: float(r) for t, r in zip(points, res)},
-            residual_mm=float(np.sqrt(np.mean(res ** 2))) if not three else 0.0,
-            uncertainty_mm=unc_mm, uncertainty_rad=unc_rad, stats=self.stats,
-            camera_calibration=cal)
+            residual_mm=residual_mm, uncertainty_mm=unc_mm, uncertainty_rad=unc_rad,
+            stats=self.stats, camera_calibration=cal, quality=quality)
+
+    def _noise_so_far(self, done: list[_PointTrack]) -> float:
+        """The per-image noise (px) the images so far show, at least the configured prior."""
+        measured = [t.frozen() for t in done if len(t.observations) >= 2]
+        return self._pixel_noise(measured)["sigma_px"]
+
+    def _pixel_noise(self, points) -> dict[str, float]:
+        """The per-image noise (px at unit weight) this run's images show: the pooled
+        least-squares residuals of every point and of the anchor, or the configured robot
+        repeatability plus the detector's floor, whichever is larger."""
+        m = self.model
+        chi2, dof = 0.0, 0
+        for t in points:
+            obs = list(t.observations)
+            r = steps.observation_residuals(obs, m.flange_p_vtcp, m.camera, t.estimate)
+            chi2 += float(np.sum((unit_weights(obs)[:, None] * r) ** 2))
+            dof += 2 * len(obs) - 3
+        if self.second is not None:
+            obs = [o for o, _ in self.anchor_obs]
+            r = steps.observation_residuals(obs, m.flange_p_vtcp, m.camera,
+                                            self.second.base_p_anchor)
+            chi2 += float(np.sum((unit_weights(obs)[:, None] * r) ** 2))
+            dof += 2 * len(obs) - 5           # X and I, less the exact depth-match row
+        seen = math.sqrt(chi2 / dof) if dof > 0 else 0.0
+        prior = math.hypot(DETECTION_FLOOR_PX, self.params.robot_repeatability_mm *
+                           m.scale_px_per_mm)
+        return {"sigma_px": max(seen, prior), "seen_px": seen, "prior_px": prior,
+                "dof": float(dof)}
+
+    def _vtcp_covariance(self, sigma_px: float) -> np.ndarray:
+        """The virtual TCP's covariance (flange, mm^2): from this run's anchor images, or the
+        one the cached camera calibration recorded (scaled to this run's noise)."""
+        m = self.model
+        if self.second is not None:
+            obs = [o for o, _ in self.anchor_obs]
+            return steps.vtcp_covariance(obs, m.camera, DEPTH_PRIOR_LOOSE_MM, unit_weights(obs),
+                                         sigma_px)
+        cached = _vtcp_cov_from(self.cached.quality if self.cached is not None else {})
+        if cached is None:
+            return (CACHED_VTCP_SIGMA_MM ** 2) * np.eye(3)
+        return cached
+
+    def _inconsistency_message(self, c: identity.Consistency) -> str:
+        a, b = c.worst_pair
+        who = (f"point {c.suspect} does not fit the others" if c.suspect is not None else
+               "one of them is not the designated point, or the part differs from its drawing")
+        return (f"the measured points do not fit the part: the distance {a}-{b} is "
+                f"{c.misfit_mm:.2f} mm off the CAD distance (test {c.statistic:.1f} > "
+                f"{c.threshold:.1f} at significance {self.params.consistency_significance:g}, "
+                f"floor {self.params.consistency_floor_mm:.2f} mm); {who}")
+
+    def _check_gates(self, unc_mm: float, unc_rad: float, residual_mm: float, n: int) -> None:
+        gates = self.params.accept
+        missed = []
+        if unc_mm > gates.max_uncertainty_mm:
+            missed.append(f"uncertainty {unc_mm:.3f} mm > {gates.max_uncertainty_mm:.3f} mm "
+                          "(accept.max_uncertainty_mm)")
+        if unc_rad > gates.max_uncertainty_rad:
+            missed.append(f"uncertainty {math.degrees(unc_rad):.4f} deg > "
+                          f"{math.degrees(gates.max_uncertainty_rad):.4f} deg "
+                          "(accept.max_uncertainty_deg)")
+        if n > 3 and residual_mm > gates.max_residual_mm:
+            missed.append(f"residual {residual_mm:.3f} mm > {gates.max_residual_mm:.3f} mm "
+                          "(accept.max_residual_mm)")
+        if missed:
+            raise self.fail("the result misses the acceptance gates: " + "; ".join(missed) +
+                            "; the stored result is kept")
+
+
+def unit_weights(observations) -> np.ndarray:
+    """:func:`offset_weights` scaled to 1 for an image at the target pixel."""
+    return offset_weights([o.offset_px for o in observations]) * WEIGHT_PIXEL_SIGMA_PX
+
+
+def _vtcp_cov_keys(cov: np.ndarray) -> dict[str, float]:
+    return {f"vtcp_cov_{i}{j}": float(cov[i, j]) for i in range(3) for j in range(3)}
+
+
+def _vtcp_cov_from(quality) -> np.ndarray | None:
+    try:
+        return np.array([[float(quality[f"vtcp_cov_{i}{j}"]) for j in range(3)]
+                         for i in range(3)])
+    except KeyError:
+        return None

@@ -35,9 +35,11 @@ SINGLE_VIEW_DISTANCE_SLACK_MM = 2.0
 SINGLE_VIEW_DISTANCE_FRACTION = 0.05
 #: slack (mm) of a candidate's distance once two views have seen it
 TWO_VIEW_DISTANCE_SLACK_MM = 1.0
-#: how well a candidate must fit the rays of its point's earlier images: px, plus a fraction of
-#: its offset from the target pixel (the local camera model is affine, exact only near it)
+#: how well a candidate must fit the rays of its point's earlier images: px, plus a multiple of
+#: the per-image noise seen so far, plus a fraction of its offset from the target pixel (the
+#: local camera model is affine, exact only near it)
 RAY_FIT_PX = 3.0
+RAY_FIT_NOISE_FACTOR = 5.0
 RAY_FIT_FRACTION = 0.03
 #: same cusp, same view: opening and bisector agree to within these (measured noise is < 1 deg
 #: on sharp cusps; the margin covers short, truncated legs)
@@ -137,6 +139,8 @@ class Consistency:
     worst_pair: tuple[str, str] | None
     misfit_mm: float
     suspect: str | None
+    raw_statistic: float = 0.0      # the same sum without the floor
+    pairs: int = 0
 
 
 def chi2_quantile(dof: int, significance: float) -> float:
@@ -186,6 +190,7 @@ def check_consistency(names: Sequence[str], cad: np.ndarray, measured: np.ndarra
     n = len(p)
     terms: dict[tuple[int, int], float] = {}
     misfits: dict[tuple[int, int], float] = {}
+    raw = 0.0
     for i in range(n):
         for j in range(i + 1, n):
             d = p[i] - p[j]
@@ -194,6 +199,7 @@ def check_consistency(names: Sequence[str], cad: np.ndarray, measured: np.ndarra
             r = length - float(np.linalg.norm(q[i] - q[j]))
             var = float(u @ (covariances[i] + covariances[j]) @ u) + 1e-12
             misfits[(i, j)] = r
+            raw += r * r / var
             terms[(i, j)] = 0.0 if abs(r) <= floor_mm else r * r / var
     statistic = float(sum(terms.values()))
     threshold = chi2_quantile(max(1, len(terms)), significance)
@@ -205,7 +211,7 @@ def check_consistency(names: Sequence[str], cad: np.ndarray, measured: np.ndarra
     return Consistency(ok, statistic, threshold,
                        None if worst is None else (names[worst[0]], names[worst[1]]),
                        0.0 if worst is None else abs(misfits[worst]),
-                       None if suspect is None else names[suspect])
+                       None if suspect is None else names[suspect], raw, len(terms))
 
 
 def _suspect(terms: dict[tuple[int, int], float], n: int, significance: float) -> int | None:

@@ -222,6 +222,8 @@ class CalibrationResult:
     stats: CalibrationStats
     camera_calibration: CameraCalibration
     transitions: list[tuple[str, str, str]] = field(default_factory=list)
+    #: the evidence behind the uncertainty (noise seen, virtual-TCP sigma, consistency test)
+    quality: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -232,6 +234,7 @@ class CalibrationResult:
             "residual_mm": float(self.residual_mm),
             "uncertainty_mm": float(self.uncertainty_mm),
             "uncertainty_deg": math.degrees(self.uncertainty_rad),
+            "quality": {k: float(v) for k, v in self.quality.items()},
             "stats": self.stats.to_dict(),
             "camera_calibration": self.camera_calibration.to_dict(),
             "transitions": [list(t) for t in self.transitions],

@@ -354,20 +354,74 @@ def point_covariance(observations: list[Observation], camera: LocalCamera,
     return sigma ** 2 * np.linalg.inv(a.T @ a)
 
 
+def observation_residuals(observations: list[Observation], flange_p_vtcp: np.ndarray,
+                          camera: LocalCamera, base_point: np.ndarray) -> np.ndarray:
+    """(N, 2) px: what each image shows minus what the model predicts for ``base_point``."""
+    out = []
+    for obs in observations:
+        j = point_jacobian(obs.base_T_flange[:3, :3], camera)
+        i_b = geometry.transform_points(obs.base_T_flange, flange_p_vtcp)
+        out.append(j @ (np.asarray(base_point) - i_b) -
+                   scaled_offset(obs, camera, flange_p_vtcp, base_point))
+    return np.array(out).reshape(-1, 2)
+
+
+def point_information(observations: list[Observation], camera: LocalCamera,
+                      weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For :func:`triangulate`'s point with per-image weights (1 = an image of unit pixel
+    noise): its covariance per unit pixel variance, ``(A^T W^2 A)^-1``, and its gain on the
+    virtual TCP, ``dX/dI`` (3x3): how a virtual-TCP error moves the point."""
+    rows, gain_rows = [], []
+    for obs, wk in zip(observations, weights):
+        j = point_jacobian(obs.base_T_flange[:3, :3], camera)
+        rows.append(wk * j)
+        gain_rows.append(wk * camera.jacobian)        # d(rhs)/dI of the image's equation
+    a = np.vstack(rows)
+    cov = np.linalg.inv(a.T @ a)
+    return cov, cov @ a.T @ np.vstack(gain_rows)
+
+
+def vtcp_covariance(observations: list[Observation], camera: LocalCamera,
+                    depth_prior_sigma_mm: float, weights: np.ndarray,
+                    pixel_sigma: float) -> np.ndarray:
+    """Covariance (mm^2, flange frame) of :func:`solve_feature_and_vtcp`'s virtual TCP when each
+    image's offset has noise ``pixel_sigma / weight`` px (the depth-match row is exact)."""
+    axis = camera.sight
+    first = observations[0].base_T_flange
+    rows = []
+    for obs, wk in zip(observations, weights):
+        m_x, m_i, _ = observation_rows(obs, camera)
+        rows.append(wk / pixel_sigma * np.hstack([m_x, m_i]))
+    rows.append(1e6 * np.hstack([axis @ first[:3, :3].T, -axis])[None, :])
+    rows.append(np.hstack([np.zeros(3), axis])[None, :] / depth_prior_sigma_mm)
+    a = np.vstack(rows)
+    return np.linalg.inv(a.T @ a)[3:, 3:]
+
+
 # --- step E: the frame -----------------------------------------------------------------------
 
 def frame_uncertainty(nominal_points: np.ndarray, measured_points: np.ndarray,
                       covariances: list[np.ndarray], use_three_points: bool,
-                      samples: int = 200, seed: int = 0) -> tuple[float, float]:
+                      samples: int = 200, seed: int = 0,
+                      shared: list[np.ndarray] | None = None,
+                      shared_covariance: np.ndarray | None = None) -> tuple[float, float]:
     """95th percentile of the frame's position (mm) and orientation (rad) error when the
-    points scatter with their covariances (Monte Carlo through the same frame fit)."""
+    points scatter with their covariances (Monte Carlo through the same frame fit). With
+    ``shared`` (one 3x3 gain per point) and ``shared_covariance``, one common error d ~
+    N(0, shared_covariance) per sample also moves point k by ``shared[k] @ d`` (the virtual
+    TCP's error, which every point carries)."""
     rng = np.random.default_rng(seed)
     p = np.asarray(measured_points, dtype=float)
     base = fit_work_object_frame(nominal_points, p, use_three_points)[0]
     chol = [np.linalg.cholesky(c + 1e-12 * np.eye(3)) for c in covariances]
+    common = None if shared_covariance is None else \
+        np.linalg.cholesky(np.asarray(shared_covariance) + 1e-12 * np.eye(3))
     pos, ang = [], []
     for _ in range(samples):
         noisy = np.array([pi + li @ rng.standard_normal(3) for pi, li in zip(p, chol)])
+        if common is not None:
+            d = common @ rng.standard_normal(3)
+            noisy = noisy + np.array([g @ d for g in shared])
         frame = fit_work_object_frame(nominal_points, noisy, use_three_points)[0]
         d_pos, d_ang = geometry.pose_distance(frame, base)
         pos.append(d_pos)
