@@ -268,3 +268,17 @@ def test_docs_config_md_names_every_key(cls):
     missing = [file_key(f.name) for f in dataclasses.fields(getattr(owner, cls))
                if f"`{file_key(f.name)}`" not in doc]
     assert not missing, f"docs/config.md does not describe {cls} keys {missing}"
+
+
+def test_calibration_accept_gates_are_a_nested_block_in_degrees(tmp_path):
+    text = GOOD.replace("  vtcp_rotation_deg: 60\n", "  vtcp_rotation_deg: 60\n  accept: "
+                        "{max_uncertainty_mm: 0.2, max_uncertainty_deg: 0.1}\n")
+    gates = load_config(write(tmp_path, text)).calibration.accept
+    assert gates.max_uncertainty_mm == 0.2
+    assert gates.max_uncertainty_rad == pytest.approx(math.radians(0.1))
+    assert gates.max_residual_mm == 0.3                      # the default
+    bad = GOOD.replace("  vtcp_rotation_deg: 60\n", "  vtcp_rotation_deg: 60\n  accept: "
+                       "{max_uncertainty_mm: 0, max_residual: 1}\n")
+    with pytest.raises(ConfigError) as info:
+        load_config(write(tmp_path, bad))
+    assert "calibration.accept.max_residual" in str(info.value)

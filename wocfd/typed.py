@@ -96,6 +96,10 @@ def coerce(value: Any, hint: Any, *, file: str, key: str) -> Any:
         if isinstance(value, str):
             return value
         raise ConfigError(file, key, f"must be a string, got {value!r}")
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+        if isinstance(value, hint):
+            return value
+        return dataclass_from_mapping(hint, value, file=file, key=key)    # a nested block
     if isinstance(hint, type) and isinstance(value, hint):
         return value
     raise ConfigError(file, key, f"must be {getattr(hint, '__name__', hint)}, got {value!r}")
@@ -148,6 +152,9 @@ def dataclass_to_mapping(obj: Any) -> dict[str, Any]:
     out = {}
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            out[f.name] = dataclass_to_mapping(value)
+            continue
         if file_key(f.name) != f.name:
             value = (type(value)(math.degrees(v) for v in value)
                      if isinstance(value, (list, tuple)) else
