@@ -4,7 +4,7 @@ test_daemon.py, as a subprocess with the real engine and the simulator)."""
 import asyncio
 import math
 import socket
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
@@ -145,6 +145,11 @@ def test_the_urscript_model_fails_like_the_manual_says():
 @dataclass
 class Stored:
     base_T_wobj: np.ndarray
+    work_object: int = 1
+    time_utc: str = "2026-12-20T13:20:00.123+00:00"
+    details: dict = field(default_factory=lambda: {
+        "uncertainty_mm": 0.0784, "uncertainty_deg": 0.05123, "residual_mm": 0.0,
+        "points_mm": {"origin": [0, 0, 0], "x_axis": [1, 0, 0], "xy_plane": [0, 1, 0]}})
 
 
 class ScriptedBackend:
@@ -194,7 +199,7 @@ def ask(backend, line):
 
 @pytest.mark.parametrize("line, reply", [
     (b"PING", "OK,PING,wocfd,0.1.0,proto=1"),
-    (b"HELP", "OK,HELP,PING STATUS CAL CALW RESULT POSE VERIFY ABORT HELP"),
+    (b"HELP", "OK,HELP,PING STATUS CAL CALW RESULT POSE QUALITY VERIFY ABORT HELP"),
     (b"STATUS", "OK,STATUS,IDLE"),
     (b"ABORT", "OK,ABORT"),
     (b"RESULT,1", "OK,RESULT,1,412.000,-125.000,30.000,180.0000,0.0000,90.0000"),
@@ -204,6 +209,9 @@ def ask(backend, line):
     (b"RESULT", "ER,RESULT,02,takes 1 argument"),
     (b"PING,1", "ER,PING,02,takes 0 arguments"),
     (b"POSE,2", "(6,0,0,0,0,0,0)"),
+    (b"QUALITY,1", "OK,QUALITY,1,0.078,0.0512,0.000,3,2026-12-20T13:20:00.123+00:00"),
+    (b"QUALITY,2", "ER,QUALITY,06,no result for work object 2"),
+    (b"QUALITY", "ER,QUALITY,02,takes 1 argument"),
     (b"POSE,9", "(3,0,0,0,0,0,0)"),
     (b"POSE", "(2,0,0,0,0,0,0)"),
     (b"FROB,1", "ER,FROB,01,unknown command; HELP lists them"),

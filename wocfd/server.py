@@ -29,7 +29,7 @@ log = logging.getLogger(__name__)
 
 MAX_LINE = 256
 TERMINATOR_BYTES = b"\r\n\0"
-VERBS = ("PING", "STATUS", "CAL", "CALW", "RESULT", "POSE", "VERIFY", "ABORT", "HELP")
+VERBS = ("PING", "STATUS", "CAL", "CALW", "RESULT", "POSE", "QUALITY", "VERIFY", "ABORT", "HELP")
 
 #: the fixed error codes (docs/protocol.md)
 CODES = {
@@ -407,6 +407,31 @@ class CommandProcessor:
         if stored is None:
             raise CommandError("06", f"no result for work object {wobj}")
         return pose_tuple(stored.base_T_wobj)
+
+    async def _do_quality(self, request: Request) -> str:
+        self._arity(request, 1, 1)
+        wobj = parse_wobj(request.args[0], self.backend.work_object_ids())
+        stored = self.backend.current_result(wobj)
+        if stored is None:
+            raise CommandError("06", f"no result for work object {wobj}")
+        return ok("QUALITY", wobj, *quality_fields(stored))
+
+
+def quality_fields(stored) -> list[str]:
+    """95 % bound mm (3 decimals) and deg (4), rms residual mm (3), number of points, time of
+    the run (UTC, ISO 8601), from a stored result's details.
+
+    :raises CommandError: 06 when the result recorded no uncertainty (the paper's method)"""
+    d = stored.details
+    try:
+        values = (float(d["uncertainty_mm"]), float(d["uncertainty_deg"]), float(d["residual_mm"]))
+        points = len(d["points_mm"])
+    except (KeyError, TypeError, ValueError):
+        values, points = (math.nan,), 0
+    if not all(math.isfinite(v) for v in values):
+        raise CommandError("06", f"no uncertainty recorded for work object {stored.work_object}")
+    return [fixed(values[0], 3), fixed(values[1], 4), fixed(values[2], 3), str(points),
+            stored.time_utc]
 
 
 # --- the listener ----------------------------------------------------------------------------
