@@ -79,11 +79,23 @@ ANCHOR_REUSE_PX = 4.0
 SERVO_NOISE_FACTOR = 3.0
 #: sigma (mm) of a point's prediction while only one view has seen it
 POINT_PRIOR_SIGMA_MM = 10.0
+#: Monte Carlo samples of the frame's 95 % bound (its own scatter: a few per cent)
+UNCERTAINTY_SAMPLES = 400
+#: the noise estimate is the upper limit at this confidence (chi-square quantile 1 - this)
+NOISE_CONFIDENCE = 0.7
 #: the detector's own noise floor (px): what the images of a perfectly repeatable robot show
 DETECTION_FLOOR_PX = 0.03
 #: a cached camera calibration that did not record its virtual TCP's covariance: assume this
 #: (mm, 1 sigma per axis; what the benchmark's full runs measure)
 CACHED_VTCP_SIGMA_MM = 0.03
+#: the camera check: at most this many moves to centre a cusp, then the cusp may move this
+#: many sigma of the expected scatter, and never less than this (px)
+CAMERA_CHECK_CENTRING_MOVES = 3
+#: the check's turn: a moved line shows as 2 sin(turn/2) times its shift; 45 deg is 0.77x at
+#: half the time of 90 deg
+CAMERA_CHECK_TURN_RAD = math.radians(45.0)
+CAMERA_CHECK_SIGMAS = 4.0
+CAMERA_CHECK_MIN_PX = 0.4
 #: a region of interest reaches this far (px) past the identity gate, so that a vertex at its
 #: edge still has the first ~30 px of each leg inside it
 ROI_LEG_MARGIN_PX = 60.0
@@ -99,15 +111,21 @@ def calibrate(robot: Robot, camera: Camera, wobj: WorkObjectSpec,
               params: CalibrationParams = CalibrationParams(), *,
               camera_calibration: CameraCalibration | None = None,
               observer: CalibrationObserver | None = None,
-              abort: threading.Event | None = None) -> CalibrationResult:
-    """Calibrate ``wobj``; blocking. With ``camera_calibration`` the camera steps are skipped.
+              abort: threading.Event | None = None,
+              camera_moved: str = "recalibrate") -> CalibrationResult:
+    """Calibrate ``wobj``; blocking. With ``camera_calibration`` the camera steps are skipped
+    once a check shows the cached model still fits the camera; when it does not,
+    ``camera_moved`` says what happens: ``"recalibrate"`` runs the camera steps (the result's
+    ``camera_steps_run`` is then True), ``"fail"`` refuses (VERIFY).
 
     :raises CalibrationError: naming the step that failed and why (the robot is stopped)
     :raises CalibrationAborted: when ``abort`` was set (the robot is stopped)
     """
     if params.method == "paper":
         return PaperRun(robot, camera, wobj, params, None, observer, abort).run()
-    return ImprovedRun(robot, camera, wobj, params, camera_calibration, observer, abort).run()
+    run = ImprovedRun(robot, camera, wobj, params, camera_calibration, observer, abort)
+    run.camera_moved_action = camera_moved
+    return run.run()
 
 
 # --- what each step gives (frozen) ----------------------------------------------------------
@@ -168,6 +186,17 @@ class CameraModel:
         """The flange pose that puts the virtual TCP on ``base_point`` in ``view``."""
         r = self.view_R(view)
         return geometry.make_transform(r, base_point - r @ self.flange_p_vtcp)
+
+
+@dataclass(frozen=True, eq=False)
+class CameraCheck:
+    """CAMERA_CHECK: how far a centred cusp moved in a turn about the cached line of sight,
+    the limit the model's own uncertainty allows, and the line's shift that implies (mm)."""
+
+    shift_px: float
+    limit_px: float
+    turn_rad: float
+    line_shift_mm: float
 
 
 @dataclass(frozen=True, eq=False)
@@ -242,6 +271,8 @@ class ImprovedRun(RunBase):
         self.view2_options: list[np.ndarray] = []     # view-2 transforms not yet found unreachable
         self.view = 1                                 # the view the robot is in
         self.first_image: np.ndarray | None = None    # the anchor's first image
+        self.camera_moved_action = "recalibrate"      # or "fail" (VERIFY)
+        self.camera_check: CameraCheck | None = None  # the cached model's check
 
     def _start(self) -> tuple[CalEvent, str]:
         if self.cached is None:
@@ -269,9 +300,21 @@ class ImprovedRun(RunBase):
         tilt = math.degrees(geometry.rotation_angle(self.second.flange_T_view2[:3, :3]))
         return f"view 2 tilted {tilt:.0f} deg"
 
-    def _step_cached_camera(self) -> str:
+    def _step_cached_camera(self) -> str | None:
         self.model = self.use_cached_camera()
-        return "camera model from the cache"
+        self.camera_check = self.check_camera()
+        c = self.camera_check
+        summary = (f"cached camera model: the centred cusp moved {c.shift_px:.2f} px in a "
+                   f"{math.degrees(c.turn_rad):.0f} deg turn about the line of sight (limit "
+                   f"{c.limit_px:.2f} px)")
+        if c.shift_px <= c.limit_px:
+            return summary
+        if self.camera_moved_action == "fail":
+            raise self.fail("camera moved since its calibration; run CAL,n,FULL (" + summary + ")")
+        log.warning("camera moved since its calibration (%s): running the camera steps", summary)
+        self.model = None
+        self.machine.fire(CalEvent.CAMERA_MOVED, summary)
+        return None
 
     def _step_points(self) -> str:
         self.points = self.measure_points()
@@ -563,6 +606,53 @@ class ImprovedRun(RunBase):
             here, geometry.make_transform(self.model.view_R(v))))     # start in the nearer view
         return self.model
 
+    def check_camera(self) -> CameraCheck:
+        """Does the cached model still predict what the camera sees? Centre any cusp on the
+        target pixel, turn about the line of sight through the virtual TCP: a point on the
+        line of sight stays on it at any depth, so the cusp stays on the target pixel unless
+        the line has moved in the flange (a bumped camera; a roll about the line itself, or a
+        shift along it, moves nothing that matters)."""
+        m, p = self.model, self.params
+        e = self.look("a cusp for the camera check") - m.target_px
+        for _ in range(CAMERA_CHECK_CENTRING_MOVES):
+            if np.linalg.norm(e) < p.servo_tolerance_px:
+                break
+            target = self.pose.copy()
+            target[:3, 3] += self.pose[:3, :3] @ np.linalg.pinv(m.camera.jacobian) @ e
+            self.move_to(target, "centring a cusp for the camera check")
+            e = self.look("a cusp for the camera check", predicted=m.target_px,
+                          gate_px=servo_gate_px(m.scale_px_per_mm, p.feature_gate_mm)) - m.target_px
+        start, turn = self.pose.copy(), CAMERA_CHECK_TURN_RAD
+        for angle in (turn, -turn):
+            target = start @ geometry.rotation_about_point(m.flange_p_vtcp, m.camera.sight, angle)
+            try:
+                self.move_to(target, "the camera-check turn")
+                turn = angle
+                break
+            except UnreachableError as err:
+                log.info("camera-check turn out of reach (%s); trying the other way", err)
+        else:
+            raise self.fail("the camera-check turn about the line of sight is out of reach both "
+                            "ways; run CAL,n,FULL")
+        after = self.look("the cusp after the camera-check turn", predicted=m.target_px,
+                          gate_px=servo_gate_px(m.scale_px_per_mm, p.feature_gate_mm)) - m.target_px
+        # A cusp at lateral offset q from the cached line L, which is d from the true line:
+        # e = s (q - d) before, e' = s (R q - d) after, so e' - R e = s (R - 1) d: zero for any
+        # q when d = 0 (R turns image offsets by -turn, as in step B).
+        c, si = math.cos(-turn), math.sin(-turn)
+        shift = float(np.linalg.norm(after - np.array([[c, -si], [si, c]]) @ e))
+        lever = 2.0 * math.sin(abs(turn) / 2.0) * m.scale_px_per_mm     # px per mm of line shift
+        sigma_px = math.hypot(DETECTION_FLOOR_PX, p.robot_repeatability_mm * m.scale_px_per_mm)
+        vtcp_cov = _vtcp_cov_from(self.cached.quality)
+        lateral = 0.0 if vtcp_cov is None else float(math.sqrt(max(0.0, np.trace(
+            vtcp_cov) - m.camera.sight @ vtcp_cov @ m.camera.sight) / 2.0))
+        limit = max(CAMERA_CHECK_MIN_PX, CAMERA_CHECK_SIGMAS * math.hypot(
+            math.sqrt(2.0) * sigma_px, lever * lateral))
+        here = geometry.make_transform(self.pose[:3, :3])
+        self.view = min((1, 2), key=lambda v: geometry.rotation_between(
+            here, geometry.make_transform(self.model.view_R(v))))
+        return CameraCheck(shift, limit, abs(turn), shift / lever)
+
     # --- D --------------------------------------------------------------------------------
     def _tracks(self) -> list[_PointTrack]:
         """One track per designated point; the anchor's first, with its images near the
@@ -775,7 +865,7 @@ class ImprovedRun(RunBase):
             inflation = max(inflation, chi2 / (3 * len(points) - 6))
         vtcp_cov = self._vtcp_covariance(noise["sigma_px"])
         unc_mm, unc_rad = steps.frame_uncertainty(
-            nominal, measured, [inflation * c for c in covs], three,
+            nominal, measured, [inflation * c for c in covs], three, samples=UNCERTAINTY_SAMPLES,
             shared=[g for _, g in infos], shared_covariance=vtcp_cov)
         residual_mm = float(np.sqrt(np.mean(res ** 2))) if not three else 0.0
         self._check_gates(unc_mm, unc_rad, residual_mm, len(points))
@@ -797,7 +887,8 @@ class ImprovedRun(RunBase):
             points_mm={t.point.name: t.estimate for t in points},
             residuals_mm={t.point.name: float(r) for t, r in zip(points, res)},
             residual_mm=residual_mm, uncertainty_mm=unc_mm, uncertainty_rad=unc_rad,
-            stats=self.stats, camera_calibration=cal, quality=quality)
+            stats=self.stats, camera_calibration=cal, quality=quality,
+            camera_steps_run=self.second is not None)
 
     def _noise_so_far(self, done: list[_PointTrack]) -> float:
         """The per-image noise (px) the images so far show, at least the configured prior."""
@@ -821,7 +912,9 @@ class ImprovedRun(RunBase):
                                             self.second.base_p_anchor)
             chi2 += float(np.sum((unit_weights(obs)[:, None] * r) ** 2))
             dof += 2 * len(obs) - 5           # X and I, less the exact depth-match row
-        seen = math.sqrt(chi2 / dof) if dof > 0 else 0.0
+        # the residuals of one run are few: take the one-sigma upper confidence limit of the
+        # noise they show (70 %), not its most likely value (which understates it in half the runs)
+        seen = math.sqrt(chi2 / identity.chi2_quantile(dof, NOISE_CONFIDENCE)) if dof > 0 else 0.0
         prior = math.hypot(DETECTION_FLOOR_PX, self.params.robot_repeatability_mm *
                            m.scale_px_per_mm)
         return {"sigma_px": max(seen, prior), "seen_px": seen, "prior_px": prior,
@@ -837,7 +930,11 @@ class ImprovedRun(RunBase):
                                          sigma_px)
         cached = _vtcp_cov_from(self.cached.quality if self.cached is not None else {})
         if cached is None:
-            return (CACHED_VTCP_SIGMA_MM ** 2) * np.eye(3)
+            cached = (CACHED_VTCP_SIGMA_MM ** 2) * np.eye(3)
+        if self.camera_check is not None:       # what the check saw the line move, sideways
+            sight = m.camera.sight
+            cached = cached + self.camera_check.line_shift_mm ** 2 * (
+                np.eye(3) - np.outer(sight, sight))
         return cached
 
     def _inconsistency_message(self, c: identity.Consistency) -> str:
