@@ -381,7 +381,8 @@ class DeviceWorker:
         if job.abort.is_set():
             raise CalibrationAborted("START", job.abort_reason or "aborted")
         result = engine(self.robot, self.camera, spec, config.calibration,
-                        camera_calibration=cached, observer=observer, abort=job.abort)
+                        camera_calibration=cached, observer=observer, abort=job.abort,
+                        camera_moved="fail" if job.verb == "VERIFY" else "recalibrate")
         summary = result.to_dict()
         if job.verb == "VERIFY":
             drift_mm, drift_rad = geometry.frame_error(result.base_T_wobj,
@@ -396,17 +397,17 @@ class DeviceWorker:
             return {"verify": {"passed": passed, "drift_mm": drift_mm,
                                "drift_deg": math.degrees(drift_rad),
                                "against_run": job.stored_run_id}, "calibration": summary}
+        reused = cached is not None and not result.camera_steps_run    # else the camera moved
         stored = self.store.save_result(job.wobj, spec.name, result.base_T_wobj, job.run_id,
-                                        camera_calibration_reused=cached is not None,
-                                        details=summary)
-        if cached is None:
+                                        camera_calibration_reused=reused, details=summary)
+        if not reused:
             self.store.save_camera_calibration(identity, result.camera_calibration, job.run_id,
                                                {"robot": dict(config.robot),
                                                 "camera": dict(config.camera)})
         xyz, rpy = geometry.pose_to_xyz_rpy_deg(stored.base_T_wobj)
         log.info("CAL work object %d: done, xyz %s mm rpy %s deg, residual %.3f mm%s",
                  job.wobj, " ".join(f"{v:.3f}" for v in xyz), " ".join(f"{v:.4f}" for v in rpy),
-                 result.residual_mm, " (cached camera calibration)" if cached else "")
+                 result.residual_mm, " (cached camera calibration)" if reused else "")
         return {"calibration": summary}
 
 

@@ -50,6 +50,12 @@ log = logging.getLogger(__name__)
 #: image motion is not a fixed feature seen by a camera
 MAX_ANISOTROPY = 0.05
 MAX_MISFIT = 0.05
+#: causes named when step A's image motion does not fit a camera: another cusp this close to
+#: the anchor (px), a depth ratio |q| this large in the +- moves (a 20 mm move at 250 mm gives
+#: |q| < 0.08), an anchor this far from the centre (fraction of the shorter image side)
+NEAR_CUSP_PX = 120.0
+MAX_DEPTH_RATIO_Q = 0.3
+FAR_FROM_CENTRE_FRACTION = 0.35
 #: centring the anchor on a configured target pixel: done within this, at most this many
 #: moves, never further than this fraction of the image diagonal, and a failure beyond
 CENTRE_TOL_PX = 0.5
@@ -341,17 +347,37 @@ class ImprovedRun(RunBase):
             p0, u0 = self._centre_anchor(p0, u0, jac, target)
             jac, q = self._jacobian_at(p0, u0)      # the image Jacobian differs off-centre
         orient = steps.orientation_from_jacobian(jac)
+        others = self._other_cusps(u0)
         if orient.anisotropy > MAX_ANISOTROPY or orient.misfit > MAX_MISFIT:
             raise self.fail(f"the image motion does not fit a camera (anisotropy "
-                            f"{orient.anisotropy:.3f}, misfit {orient.misfit:.3f}); is the feature "
-                            "fixed and the image unmirrored?")
+                            f"{orient.anisotropy:.3f}, misfit {orient.misfit:.3f}): "
+                            + self._anisotropy_causes(u0, others, q))
         flange_R_camera = p0[:3, :3].T @ orient.base_R_camera
         depth_mm = steps.depth_from_q(q, np.eye(3), orient.base_R_camera, p.orientation_step_mm)
         cam = steps.LocalCamera.from_base_jacobian(jac, p0[:3, :3], flange_R_camera[:, 2],
                                                    depth_mm)
         self.anchor_obs.append((steps.Observation(p0, u0 - target), 1))
         return OrientationResult(target, orient.scale_px_per_mm, flange_R_camera, depth_mm, cam,
-                                 p0, self._other_cusps(u0))
+                                 p0, others)
+
+    def _anisotropy_causes(self, u0: np.ndarray, others, q: np.ndarray) -> str:
+        """The likely causes, most specific first, from what this run saw."""
+        causes = []
+        near = [float(np.linalg.norm(o - u0)) for o in others]
+        if near and min(near) < NEAR_CUSP_PX:
+            causes.append(f"a second cusp {min(near):.0f} px from the anchor (the detector may "
+                          "have taken one for the other, or their shapes overlap)")
+        if np.any(np.abs(q) > MAX_DEPTH_RATIO_Q):
+            causes.append("the anchor's image moved unevenly in the +- moves (another cusp "
+                          "taken for it, or cusps that overlap)")
+        off = float(np.linalg.norm(u0 - self.image_centre()))
+        if off > FAR_FROM_CENTRE_FRACTION * min(self.image_size):
+            causes.append(f"the anchor is {off:.0f} px from the image centre, where lens "
+                          "distortion and perspective bend the motion (teach a search_pose that "
+                          "shows a cusp near the centre, or set target_px)")
+        causes.append("strong lens distortion (k1 of 0.15 or more)")
+        causes.append("a feature that moves, or a mirrored image")
+        return "; ".join(causes)
 
     def _other_cusps(self, anchor_px: np.ndarray) -> tuple[np.ndarray, ...]:
         """Every cusp in the first image but the anchor (px): rivals for its identity."""
