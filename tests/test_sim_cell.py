@@ -22,9 +22,9 @@ SimCell = cell.SimCellProcess
 
 
 def test_sim_cell_is_a_cli_subcommand():
-    from wocfd import cli
+    from wocfd.cli import main
 
-    assert "wocfd.sim.cell" in cli.SUBCOMMAND_MODULES
+    assert "wocfd.cli.sim_cell" in main.SUBCOMMAND_MODULES
     assert set(cell.EMULATORS) == {"ur", "modbus", "itri7a6"}
 
 
@@ -74,7 +74,7 @@ def test_bad_arguments_are_clear_errors():
     with pytest.raises(ConfigError, match="unknown emulator"):
         cell.start_emulator("abb", None, HOST, None, {})
     with pytest.raises(ConfigError, match="fixed"):
-        from wocfd.sim.ur_emulator import start
+        from wocfd.sim.ur.servers import start
         start(None, HOST, 1234, {})
 
 

@@ -14,7 +14,8 @@ from collections.abc import Callable, Mapping
 import numpy as np
 
 from .. import geometry
-from ..errors import CalibrationAborted, CalibrationError, LimitViolation, VisionError, WocfdError
+from ..errors import (CalibrationAborted, CalibrationError, ErrorCode, LimitViolation, VisionError,
+                      WocfdError)
 from ..plugins import Camera, Robot
 from ..safety import MotionSpeed
 from .machine import CalEvent, CalibrationMachine, CalState
@@ -93,7 +94,7 @@ class RunBase:
             self._safe_stop()
             step = self.machine.state.value
             failure = CalibrationError(step, f"{type(err).__name__}: {err}")
-            failure.code = err.code if err.code not in ("99",) else failure.code
+            failure.code = err.code if err.code is not ErrorCode.INTERNAL else failure.code
             self.machine.fire(CalEvent.FAIL, str(failure))
             raise failure from err
         finally:
