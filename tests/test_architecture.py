@@ -30,8 +30,7 @@ KNOWN_SIM_TO_DRIVERS: set[tuple[str, str]] = {
     ("wocfd.sim.itri_emulator", "wocfd.drivers.itri7a6"),   # RasDialect
 }
 
-#: import cycles tolerated until their fix lands (issue 8): engine imports paper lazily, paper
-#: imports ImprovedRun, RunBase and predicted_frame from engine
+#: import cycles tolerated until their fix lands (none left: calibration/run.py broke the last)
 KNOWN_CYCLES: set[frozenset[str]] = set()
 
 

@@ -28,6 +28,10 @@ def test_calibrate_sim_json_prints_the_scene_readme_object():
     assert frame.shape == (4, 4) and np.allclose(frame[3], [0, 0, 0, 1])
     assert set(out["points_mm"]) == {"origin", "x_axis", "xy_plane"}
     assert out["truth_error"]["position_mm"] < 0.08
+    quality = out["quality"]                       # what QUALITY,<wobj> reports
+    assert quality["points"] == 3 and quality["residual_mm"] == 0.0
+    assert 0.0 < quality["uncertainty_mm"] < 0.3 and 0.0 < quality["uncertainty_deg"] < 0.15
+    assert quality["time_utc"].endswith("+00:00")
     assert out["truth_error"]["orientation_deg"] < 0.05
     assert out["stats"]["robot_time_s"] < 20.0
     # progress on stderr: states and moves so far

@@ -902,7 +902,7 @@ class ImprovedRun(RunBase):
             target_px=(float(m.target_px[0]), float(m.target_px[1])),
             image_size=tuple(int(v) for v in self.image_size),
             quality={"depth_mm": float(m.depth_mm or 0.0), **_vtcp_cov_keys(vtcp_cov)})
-        quality = {"pixel_sigma_px": noise["sigma_px"], "pixel_sigma_seen_px": noise["seen_px"],
+        evidence = {"pixel_sigma_px": noise["sigma_px"], "pixel_sigma_seen_px": noise["seen_px"],
                    "pixel_sigma_prior_px": noise["prior_px"], "residual_dof": noise["dof"],
                    "vtcp_sigma_mm": float(math.sqrt(max(0.0, np.trace(vtcp_cov)))),
                    "consistency_statistic": consistency.statistic,
@@ -913,7 +913,7 @@ class ImprovedRun(RunBase):
             points_mm={t.point.name: t.estimate for t in points},
             residuals_mm={t.point.name: float(r) for t, r in zip(points, res)},
             residual_mm=residual_mm, uncertainty_mm=unc_mm, uncertainty_rad=unc_rad,
-            stats=self.stats, camera_calibration=cal, quality=quality,
+            stats=self.stats, camera_calibration=cal, evidence=evidence,
             camera_steps_run=self.second is not None)
 
     def _noise_so_far(self, done: list[_PointTrack]) -> float:

@@ -223,7 +223,7 @@ class CalibrationResult:
     camera_calibration: CameraCalibration
     transitions: list[tuple[str, str, str]] = field(default_factory=list)
     #: the evidence behind the uncertainty (noise seen, virtual-TCP sigma, consistency test)
-    quality: dict[str, float] = field(default_factory=dict)
+    evidence: dict[str, float] = field(default_factory=dict)
     #: the camera steps ran in this run (no cache, or the cached model failed its check)
     camera_steps_run: bool = True
 
@@ -236,7 +236,7 @@ class CalibrationResult:
             "residual_mm": float(self.residual_mm),
             "uncertainty_mm": float(self.uncertainty_mm),
             "uncertainty_deg": math.degrees(self.uncertainty_rad),
-            "quality": {k: float(v) for k, v in self.quality.items()},
+            "evidence": {k: float(v) for k, v in self.evidence.items()},
             "camera_steps_run": bool(self.camera_steps_run),
             "stats": self.stats.to_dict(),
             "camera_calibration": self.camera_calibration.to_dict(),

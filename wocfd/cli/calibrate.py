@@ -7,6 +7,7 @@ the scene-file README on stdout. A failure exits non-zero with one line naming t
 from __future__ import annotations
 
 import argparse
+import datetime as _dt
 import json
 import math
 import sys
@@ -126,6 +127,12 @@ def result_to_json(result: CalibrationResult) -> dict[str, Any]:
                  "rpy_deg": [round(float(v), 6) for v in rpy]}
     d["base_T_wobj"] = [[round(float(v), 6) for v in row] for row in np.asarray(result.base_T_wobj)]
     d["points_mm"] = {k: [round(float(v), 6) for v in p] for k, p in result.points_mm.items()}
+    # what QUALITY,<wobj> reports on the command port for a stored result
+    d["quality"] = {"uncertainty_mm": round(float(result.uncertainty_mm), 6),
+                    "uncertainty_deg": round(math.degrees(result.uncertainty_rad), 6),
+                    "residual_mm": round(float(result.residual_mm), 6),
+                    "points": len(result.points_mm),
+                    "time_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
     return d
 
 
