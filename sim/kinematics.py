@@ -281,3 +281,107 @@ def arm_for(model: str) -> Itri7A6 | None:
     if model == "free":
         return None
     raise ValueError(f"unknown robot model {model!r} (known: itri-7a6, free)")
+
+
+# --- the real arm: the model its controller uses, plus kinematic errors ---------------------
+
+def draw_dh_delta(rng: np.random.Generator, length_sigma_mm: float,
+                  angle_sigma_rad: float) -> np.ndarray:
+    """Kinematic errors of an arm: one row [da_mm, dd_mm, dalpha_rad, dtheta_rad] per joint, each
+    normal with the given sigma."""
+    sigmas = np.array([length_sigma_mm, length_sigma_mm, angle_sigma_rad, angle_sigma_rad])
+    return rng.normal(size=(6, 4)) * sigmas
+
+
+class RealItri7A6:
+    """The physical 7A6: the nominal DH parameters of :class:`Itri7A6` plus ``dh_delta`` (one
+    row [da_mm, dd_mm, dalpha_rad, dtheta_rad] per joint). It only moves (forward kinematics):
+    the controller solves its inverse kinematics with the nominal model, so the flange lands at
+    ``RealItri7A6.forward(q)`` where the controller believes ``Itri7A6.forward(q)``."""
+
+    def __init__(self, dh_delta):
+        delta = np.asarray(dh_delta, dtype=float).reshape(6, 4)
+        nominal = Itri7A6
+        self.dh_delta = delta
+        self.a = tuple(nominal.a[i] + delta[i, 0] for i in range(6))
+        self.d = tuple(nominal.d[i] + delta[i, 1] for i in range(6))
+        self.alpha = tuple(nominal.alpha[i] + delta[i, 2] for i in range(6))
+        self.offset = tuple(nominal.offset[i] + delta[i, 3] for i in range(6))
+
+    def forward(self, q) -> np.ndarray:
+        """The true ``base_T_flange`` (4x4, mm) at joint vector ``q`` (radians)."""
+        t = np.eye(4)
+        for i in range(6):
+            theta = float(q[i]) + self.offset[i]
+            ct, st = math.cos(theta), math.sin(theta)
+            ca, sa = math.cos(self.alpha[i]), math.sin(self.alpha[i])
+            t = t @ np.array([[ct, -st * ca, st * sa, self.a[i] * ct],
+                              [st, ct * ca, -ct * sa, self.a[i] * st],
+                              [0.0, sa, ca, self.d[i]],
+                              [0.0, 0.0, 0.0, 1.0]])
+        return t
+
+
+#: the rms (vector norm) flange error of a 7A6 with kinematic errors, per unit sigma, around its
+#: home configuration (joints +-0.5 rad; tests/test_kinematics.py measures it): translation per
+#: mm of length sigma and per rad of angle sigma, rotation per rad of angle sigma. A 'free'
+#: robot's error field has these rms values.
+FREE_MM_PER_LENGTH_SIGMA = 3.4
+FREE_MM_PER_ANGLE_SIGMA_RAD = 920.0
+FREE_RAD_PER_ANGLE_SIGMA_RAD = 3.5
+#: wavelength range (mm) of the field's spatial waves; rotation couples through the flange axis
+FREE_WAVELENGTH_MM = (600.0, 1500.0)
+_FREE_WAVES = 4
+
+
+class SmoothErrorField:
+    """A 'free' robot's kinematic error: the real flange pose is the commanded one moved by a
+    smooth function of the commanded pose, with the rms of a 7A6 that has the same sigmas.
+
+    Translation and rotation (a rotation vector about the flange origin, base axes) are each a
+    sum of ``_FREE_WAVES`` plane waves ``A_k sin(w_k . p + c_k . z + phi_k)`` of the flange
+    position p (wavelengths 600-1500 mm) and flange z axis z (so that a turn of the tool also
+    changes the error, as joint errors do). Drawn once from ``rng``.
+    """
+
+    def __init__(self, rng: np.random.Generator, length_sigma_mm: float, angle_sigma_rad: float):
+        t_rms = math.hypot(FREE_MM_PER_LENGTH_SIGMA * length_sigma_mm,
+                           FREE_MM_PER_ANGLE_SIGMA_RAD * angle_sigma_rad)
+        r_rms = FREE_RAD_PER_ANGLE_SIGMA_RAD * angle_sigma_rad
+        n = _FREE_WAVES
+        lo, hi = FREE_WAVELENGTH_MM
+
+        def waves():
+            directions = rng.normal(size=(n, 3))
+            directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+            k = 2.0 * math.pi / rng.uniform(lo, hi, size=(n, 1)) * directions
+            tilt = rng.normal(size=(n, 3))
+            phase = rng.uniform(0.0, 2.0 * math.pi, size=n)
+            amplitude = rng.normal(size=(n, 3))
+            # sum of n unit waves with normal amplitudes: rms per axis sqrt(n / 2)
+            return k, tilt, phase, amplitude / math.sqrt(n / 2.0)
+
+        self._t = waves()
+        self._r = waves()
+        self._t_scale = t_rms / math.sqrt(3.0)
+        self._r_scale = r_rms / math.sqrt(3.0)
+
+    @staticmethod
+    def _eval(waves, p: np.ndarray, z: np.ndarray) -> np.ndarray:
+        k, tilt, phase, amplitude = waves
+        return np.sin(k @ p + tilt @ z + phase) @ amplitude
+
+    def error(self, base_T_flange: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(translation mm, rotation vector rad) of the real flange against the commanded one."""
+        t = np.asarray(base_T_flange, dtype=float)
+        p, z = t[:3, 3], t[:3, 2]
+        return self._t_scale * self._eval(self._t, p, z), self._r_scale * self._eval(self._r, p, z)
+
+    def real(self, base_T_flange: np.ndarray) -> np.ndarray:
+        """Where the flange really is when the controller reports ``base_T_flange``."""
+        from wocfd import geometry
+        dt, dr = self.error(base_T_flange)
+        out = np.array(base_T_flange, dtype=float)
+        out[:3, :3] = geometry.rotvec_to_matrix(dr) @ out[:3, :3]
+        out[:3, 3] += dt
+        return out

@@ -1,9 +1,12 @@
-"""Scene files, version 1: the hidden truth of a simulated cell and what its integrator knows.
+"""Scene files, versions 1 and 2: the hidden truth of a simulated cell and what its integrator
+knows.
 
-The schema is ``/work/shared/scenes/README.md`` (a copy of its example is the bundled default
-scene, ``scenes/default.yaml``). Every key is checked: an unknown key, a missing required key, a
-value of the wrong type or range, a newer ``wocfd_scene`` version and designated points that name
-no feature are each a :class:`~wocfd.errors.ConfigError` naming the file, the dotted key and the
+The schema is ``docs/scenes.md`` (the bundled default scene, ``scenes/default.yaml``, is its
+version-1 example). Version 2 adds a real cell's imperfections (kinematic error, vibration, lens
+terms, defocus, mount drift, lighting, texture, clutter, feature style) and the tool used for the
+tool-point error; every one defaults to version-1 behaviour. Every key is checked: an unknown
+key, a missing required key, a value of the wrong type or range, a version-2 key in a version-1
+file, a newer ``wocfd_scene`` version and designated points that name no feature are each a :class:`~wocfd.errors.ConfigError` naming the file, the dotted key and the
 reason. Poses are ``{xyz: [x, y, z], rpy_deg: [roll, pitch, yaw]}`` (mm, degrees) with
 R = Rz(yaw) Ry(pitch) Rx(roll). Inside, lengths are mm and angles radians.
 """
@@ -25,8 +28,14 @@ from wocfd.calibration.model import FRAME_ROLES, DesignatedPoint, WorkObjectSpec
 from wocfd.errors import ConfigError, UnreachableError
 from wocfd.typed import coerce
 
-#: the scene-file version this code reads and writes
-SCENE_VERSION = 1
+#: the newest scene-file version this code reads (it reads every version from 1 on)
+SCENE_VERSION = 2
+#: keys that need ``wocfd_scene: 2`` (dotted, as in the file)
+VERSION_2_KEYS = ("camera.k2", "camera.p1", "camera.p2", "camera.focus_mm",
+                  "camera.blur_per_mm_defocus", "camera.drift_per_run", "robot.kinematic_error",
+                  "robot.settle_vibration", "lighting", "work_object.background",
+                  "work_object.clutter", "work_object.feature_style", "evaluation")
+BACKGROUNDS = ("none", "noise", "machined")
 ROBOT_MODELS = ("itri-7a6", "free")
 
 #: how far (mm) a frame-defining feature may sit off its axis or plane
@@ -41,8 +50,10 @@ def _frozen_array(value, shape) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False, kw_only=True)
 class SceneCamera:
-    """The true camera: pinhole with one radial term, mounted at ``flange_T_camera`` (OpenCV
-    axes: x right, y down, z along the view). ``cx``/``cy`` None = the image centre."""
+    """The true camera: pinhole with OpenCV's radial (k1, k2) and tangential (p1, p2) terms,
+    mounted at ``flange_T_camera`` (OpenCV axes: x right, y down, z along the view).
+    ``cx``/``cy`` None = the image centre. ``focus_mm`` None = no defocus blur;
+    ``drift_xyz_mm``/``drift_rpy_rad`` bound the mount's move between two runs."""
 
     resolution: tuple[int, int]
     fx: float
@@ -50,9 +61,16 @@ class SceneCamera:
     cx: float | None = None
     cy: float | None = None
     k1: float = 0.0
+    k2: float = 0.0
+    p1: float = 0.0
+    p2: float = 0.0
     flange_T_camera: np.ndarray
     blur_px: float = 1.0
     grey_noise: float = 2.0
+    focus_mm: float | None = None
+    blur_per_mm_defocus: float = 0.0
+    drift_xyz_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    drift_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self):
         w, h = self.resolution
@@ -68,13 +86,57 @@ class SceneCamera:
         """The 3x3 intrinsic matrix K."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
+    @property
+    def distortion(self) -> tuple[float, float, float, float]:
+        """OpenCV's first four distortion coefficients (k1, k2, p1, p2)."""
+        return (self.k1, self.k2, self.p1, self.p2)
+
+    @property
+    def drifts(self) -> bool:
+        return any(self.drift_xyz_mm) or any(self.drift_rpy_rad)
+
     def project(self, camera_points: np.ndarray) -> np.ndarray:
         """Pixel coordinates (N, 2) of points (N, 3) in the camera frame: normalised coordinates
-        x = X/Z, y = Y/Z, distorted by (1 + k1 r^2), then u = cx + fx x, v = cy + fy y."""
+        x = X/Z, y = Y/Z, distorted by OpenCV's model (k1, k2, p1, p2), then u = cx + fx x_d,
+        v = cy + fy y_d."""
         p = np.atleast_2d(np.asarray(camera_points, dtype=float))
-        xy = p[:, :2] / p[:, 2:3]
-        xy = xy * (1.0 + self.k1 * np.sum(xy * xy, axis=1, keepdims=True))
-        return np.column_stack([self.cx + self.fx * xy[:, 0], self.cy + self.fy * xy[:, 1]])
+        x, y = distort(p[:, 0] / p[:, 2], p[:, 1] / p[:, 2], self.distortion)
+        return np.column_stack([self.cx + self.fx * x, self.cy + self.fy * y])
+
+
+def distort(x: np.ndarray, y: np.ndarray, coefficients) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV's lens model on normalised coordinates: x_d = x (1 + k1 r^2 + k2 r^4)
+    + 2 p1 x y + p2 (r^2 + 2 x^2), y_d = y (1 + k1 r^2 + k2 r^4) + p1 (r^2 + 2 y^2) + 2 p2 x y."""
+    k1, k2, p1, p2 = (float(c) for c in coefficients)
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + k2 * r2)
+    return (x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
+            y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y)
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class KinematicError:
+    """How the real arm differs from its controller's model: sigmas of the link lengths (a, d)
+    and joint angles (alpha, theta offsets) drawn from the scene seed, or explicit DH deltas
+    (one row [da_mm, dd_mm, dalpha_rad, dtheta_rad] per joint)."""
+
+    length_sigma_mm: float = 0.0
+    angle_sigma_rad: float = 0.0
+    dh_delta: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.dh_delta is not None:
+            object.__setattr__(self, "dh_delta", _frozen_array(self.dh_delta, (6, 4)))
+
+
+@dataclass(frozen=True, kw_only=True)
+class Vibration:
+    """A flange oscillation started by every stop: amplitude (mm, at the stop) decaying with
+    time constant ``decay_s``, at ``frequency_hz``."""
+
+    amplitude_mm: float
+    frequency_hz: float
+    decay_s: float
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)
@@ -89,9 +151,75 @@ class SceneRobot:
     speed_rad_s: float = math.radians(60.0)
     accel_mm_s2: float = 1200.0
     settle_s: float = 0.2
+    kinematic_error: KinematicError | None = None
+    settle_vibration: Vibration | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "start", _frozen_array(self.start, (4, 4)))
+
+
+@dataclass(frozen=True, kw_only=True)
+class Specular:
+    """Reflections of ``count`` lights on the metal plate: spots ``radius_px`` wide adding up to
+    ``level`` grey levels."""
+
+    count: int = 0
+    radius_px: float = 20.0
+    level: float = 60.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class Lighting:
+    """Shop lighting, drawn per image: grey = gain * ideal + offset, times a linear gradient (up
+    to ``gradient`` across the image, any direction) and a vignetting (``vignetting`` darker at
+    the corners), plus specular spots."""
+
+    gain: tuple[float, float] = (1.0, 1.0)
+    offset: tuple[float, float] = (0.0, 0.0)
+    gradient: float = 0.0
+    vignetting: float = 0.0
+    specular: Specular = Specular()
+
+    @property
+    def active(self) -> bool:
+        return (self.gain != (1.0, 1.0) or self.offset != (0.0, 0.0) or self.gradient > 0.0
+                or self.vignetting > 0.0 or self.specular.count > 0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Background:
+    """The plate's surface: ``texture`` none, noise (grain) or machined (milling marks), at
+    ``contrast`` (fraction of the plate grey, peak)."""
+
+    texture: str = "none"
+    contrast: float = 0.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class Clutter:
+    """What else is on the part (drawn from the scene seed): cusps, dark holes, straight dark
+    grooves, engraved text; each at least ``min_distance_mm`` from every feature.
+    ``lookalikes`` of the clutter corners copy a designated feature's shape."""
+
+    corners: int = 0
+    holes: int = 0
+    edges: int = 0
+    text: int = 0
+    min_distance_mm: float = 40.0
+    lookalikes: int = 0
+
+    @property
+    def empty(self) -> bool:
+        return not (self.corners or self.holes or self.edges or self.text)
+
+
+@dataclass(frozen=True, kw_only=True)
+class FeatureStyle:
+    """How a cusp is made: its vertex rounded with this radius (mm); its face ``height_mm``
+    above (positive: a boss) or below (negative: a pocket) the plate."""
+
+    vertex_radius_mm: float = 0.0
+    height_mm: float = 0.0
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)
@@ -100,11 +228,27 @@ class SceneWorkObject:
 
     base_T_wobj: np.ndarray
     features: dict[str, np.ndarray]
+    background: Background = Background()
+    clutter: Clutter = Clutter()
+    feature_style: FeatureStyle = FeatureStyle()
 
     def __post_init__(self):
         object.__setattr__(self, "base_T_wobj", _frozen_array(self.base_T_wobj, (4, 4)))
         object.__setattr__(self, "features",
                            {str(k): _frozen_array(v, (3,)) for k, v in self.features.items()})
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class Evaluation:
+    """How the simulator scores a result: the tool (``flange_T_tool``) commanded onto the
+    designated points and onto a ``grid`` over the part."""
+
+    flange_T_tool: np.ndarray = dataclasses.field(
+        default_factory=lambda: geometry.make_transform(np.eye(3), [0.0, 0.0, 150.0]))
+    grid: tuple[int, int] = (5, 5)
+
+    def __post_init__(self):
+        object.__setattr__(self, "flange_T_tool", _frozen_array(self.flange_T_tool, (4, 4)))
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)
@@ -132,7 +276,10 @@ class Scene:
     robot: SceneRobot
     work_object: SceneWorkObject
     nominal: SceneNominal
+    lighting: Lighting = Lighting()
+    evaluation: Evaluation = dataclasses.field(default_factory=Evaluation)
     source: str = "<memory>"
+    version: int = 1
 
     @property
     def name(self) -> str:
@@ -195,9 +342,12 @@ def parse_scene(mapping: Any, source: str = "<memory>") -> Scene:
     f = source
     if not isinstance(mapping, dict):
         raise ConfigError(f, "(top)", f"a scene must be a YAML mapping, got {_kind(mapping)}")
-    _check_version(mapping, f)
+    version = _check_version(mapping, f)
+    if version < 2:
+        _refuse_version_2_keys(mapping, f)
     top = _block(mapping, f, "", required=("wocfd_scene", "seed", "camera", "robot",
-                                           "work_object", "nominal"))
+                                           "work_object", "nominal"),
+                 optional=("lighting", "evaluation"))
     seed = coerce(top["seed"], int, file=f, key="seed")
     if seed < 0:
         raise ConfigError(f, "seed", f"must not be negative, got {seed}")
@@ -205,40 +355,87 @@ def parse_scene(mapping: Any, source: str = "<memory>") -> Scene:
     robot = _robot(top["robot"], f)
     work_object = _work_object(top["work_object"], f)
     nominal = _nominal(top["nominal"], f, work_object)
+    extra: dict[str, Any] = {}
+    if "lighting" in top:
+        extra["lighting"] = _lighting(top["lighting"], f)
+    if "evaluation" in top:
+        extra["evaluation"] = _evaluation(top["evaluation"], f)
     return Scene(seed=seed, camera=camera, robot=robot, work_object=work_object, nominal=nominal,
-                 source=source)
+                 source=source, version=version, **extra)
 
 
-def _check_version(mapping: dict, f: str) -> None:
+def _check_version(mapping: dict, f: str) -> int:
     if "wocfd_scene" not in mapping:
         raise ConfigError(f, "wocfd_scene", "required key is missing (the scene-file version, "
-                          f"{SCENE_VERSION}); is this a wocfd scene file?")
+                          f"1 or {SCENE_VERSION}); is this a wocfd scene file?")
     version = mapping["wocfd_scene"]
     whole = isinstance(version, int) and not isinstance(version, bool)
     if whole and version > SCENE_VERSION:
         raise ConfigError(f, "wocfd_scene", f"scene version {version} is newer than this wocfd "
                           f"reads (version {SCENE_VERSION}); please update wocfd")
-    if not whole or version != SCENE_VERSION:
-        raise ConfigError(f, "wocfd_scene", f"must be {SCENE_VERSION}, got {version!r}")
+    if not whole or version < 1:
+        raise ConfigError(f, "wocfd_scene", f"must be 1 or {SCENE_VERSION}, got {version!r}")
+    return version
+
+
+def _refuse_version_2_keys(mapping: dict, f: str) -> None:
+    for dotted in VERSION_2_KEYS:
+        block, _, key = dotted.rpartition(".")
+        holder = mapping.get(block) if block else mapping
+        if isinstance(holder, dict) and key in holder:
+            raise ConfigError(f, dotted, "is a version-2 key; write wocfd_scene: 2 to use it")
 
 
 def _camera(value: Any, f: str) -> SceneCamera:
     b = _block(value, f, "camera", required=("resolution", "fx", "fy", "flange_T_camera"),
-               optional=("cx", "cy", "k1", "blur_px", "grey_noise"))
+               optional=("cx", "cy", "k1", "k2", "p1", "p2", "blur_px", "grey_noise",
+                         "focus_mm", "blur_per_mm_defocus", "drift_per_run"))
     w, h = coerce(b["resolution"], tuple[int, int], file=f, key="camera.resolution")
     if w <= 0 or h <= 0:
         raise ConfigError(f, "camera.resolution", f"must be two positive widths, got {[w, h]}")
     out: dict[str, Any] = {"resolution": (w, h)}
     for key in ("fx", "fy"):
         out[key] = _number(b[key], f, f"camera.{key}", positive=True)
-    for key in ("cx", "cy", "k1"):
+    for key in ("cx", "cy", "k1", "k2", "p1", "p2"):
         if key in b:
             out[key] = _number(b[key], f, f"camera.{key}")
-    for key in ("blur_px", "grey_noise"):
+    for key in ("blur_px", "grey_noise", "blur_per_mm_defocus"):
         if key in b:
             out[key] = _number(b[key], f, f"camera.{key}", non_negative=True)
+    if "focus_mm" in b:
+        out["focus_mm"] = _number(b["focus_mm"], f, "camera.focus_mm", positive=True)
+    if "drift_per_run" in b:
+        key = "camera.drift_per_run"
+        d = _block(b["drift_per_run"], f, key, optional=("xyz_mm", "rpy_deg"))
+        out["drift_xyz_mm"] = _triple(d.get("xyz_mm", 0.0), f, f"{key}.xyz_mm")
+        out["drift_rpy_rad"] = tuple(math.radians(v) for v in
+                                     _triple(d.get("rpy_deg", 0.0), f, f"{key}.rpy_deg"))
     out["flange_T_camera"] = _pose(b["flange_T_camera"], f, "camera.flange_T_camera")
     return SceneCamera(**out)
+
+
+def _triple(value: Any, f: str, key: str) -> tuple[float, float, float]:
+    """A non-negative bound per axis: one number for all three, or [x, y, z]."""
+    if isinstance(value, (list, tuple)):
+        v = coerce(value, tuple[float, float, float], file=f, key=key)
+    else:
+        v = (coerce(value, float, file=f, key=key),) * 3
+    if min(v) < 0.0:
+        raise ConfigError(f, key, f"must not be negative, got {list(v)}")
+    return tuple(float(x) for x in v)
+
+
+def _range(value: Any, f: str, key: str, non_negative: bool = False) -> tuple[float, float]:
+    """``[lo, hi]`` with lo <= hi (one number means lo = hi)."""
+    if isinstance(value, (list, tuple)):
+        lo, hi = coerce(value, tuple[float, float], file=f, key=key)
+    else:
+        lo = hi = coerce(value, float, file=f, key=key)
+    if lo > hi:
+        raise ConfigError(f, key, f"must be [lo, hi] with lo <= hi, got {[lo, hi]}")
+    if non_negative and lo < 0.0:
+        raise ConfigError(f, key, f"must not be negative, got {[lo, hi]}")
+    return (float(lo), float(hi))
 
 
 _ROBOT_NUMBERS = {  # file key -> (field, positive (else non-negative), degrees in the file)
@@ -252,13 +449,24 @@ _ROBOT_NUMBERS = {  # file key -> (field, positive (else non-negative), degrees 
 
 
 def _robot(value: Any, f: str) -> SceneRobot:
-    b = _block(value, f, "robot", required=("model", "start"), optional=tuple(_ROBOT_NUMBERS))
+    b = _block(value, f, "robot", required=("model", "start"),
+               optional=tuple(_ROBOT_NUMBERS) + ("kinematic_error", "settle_vibration"))
     model = coerce(b["model"], Literal["itri-7a6", "free"], file=f, key="robot.model")
     out: dict[str, Any] = {"model": model, "start": _pose(b["start"], f, "robot.start")}
     for key, (name, positive, degrees) in _ROBOT_NUMBERS.items():
         if key in b:
             v = _number(b[key], f, f"robot.{key}", positive=positive, non_negative=not positive)
             out[name] = math.radians(v) if degrees else v
+    if "kinematic_error" in b:
+        out["kinematic_error"] = _kinematic_error(b["kinematic_error"], f)
+    if "settle_vibration" in b:
+        key = "robot.settle_vibration"
+        v = _block(b["settle_vibration"], f, key,
+                   required=("amplitude_mm", "frequency_hz", "decay_s"))
+        out["settle_vibration"] = Vibration(
+            amplitude_mm=_number(v["amplitude_mm"], f, f"{key}.amplitude_mm", non_negative=True),
+            frequency_hz=_number(v["frequency_hz"], f, f"{key}.frequency_hz", positive=True),
+            decay_s=_number(v["decay_s"], f, f"{key}.decay_s", positive=True))
     if model == "itri-7a6":
         from .kinematics import Itri7A6
         try:
@@ -268,8 +476,109 @@ def _robot(value: Any, f: str) -> SceneRobot:
     return SceneRobot(**out)
 
 
+def _kinematic_error(value: Any, f: str) -> KinematicError:
+    key = "robot.kinematic_error"
+    b = _block(value, f, key, optional=("length_sigma_mm", "angle_sigma_deg", "dh_delta"))
+    if "dh_delta" in b:
+        if "length_sigma_mm" in b or "angle_sigma_deg" in b:
+            raise ConfigError(f, f"{key}.dh_delta", "give either dh_delta or the sigmas, not both")
+        rows = coerce(b["dh_delta"], list[tuple[float, float, float, float]], file=f,
+                      key=f"{key}.dh_delta")
+        if len(rows) != 6:
+            raise ConfigError(f, f"{key}.dh_delta", "needs one row [da_mm, dd_mm, dalpha_deg, "
+                              f"dtheta_deg] per joint (6), got {len(rows)}")
+        delta = np.array(rows, dtype=float)
+        delta[:, 2:] = np.radians(delta[:, 2:])
+        return KinematicError(dh_delta=delta)
+    return KinematicError(
+        length_sigma_mm=_number(b.get("length_sigma_mm", 0.0), f, f"{key}.length_sigma_mm",
+                                non_negative=True),
+        angle_sigma_rad=math.radians(_number(b.get("angle_sigma_deg", 0.0), f,
+                                             f"{key}.angle_sigma_deg", non_negative=True)))
+
+
+def _lighting(value: Any, f: str) -> Lighting:
+    b = _block(value, f, "lighting",
+               optional=("gain", "offset", "gradient", "vignetting", "specular"))
+    out: dict[str, Any] = {}
+    if "gain" in b:
+        out["gain"] = _range(b["gain"], f, "lighting.gain", non_negative=True)
+    if "offset" in b:
+        out["offset"] = _range(b["offset"], f, "lighting.offset")
+    for key in ("gradient", "vignetting"):
+        if key in b:
+            out[key] = _number(b[key], f, f"lighting.{key}", non_negative=True)
+            if out[key] >= 1.0:
+                raise ConfigError(f, f"lighting.{key}", f"must be below 1, got {out[key]}")
+    if "specular" in b:
+        key = "lighting.specular"
+        sp = _block(b["specular"], f, key, optional=("count", "radius_px", "level"))
+        count = coerce(sp.get("count", 0), int, file=f, key=f"{key}.count")
+        if count < 0:
+            raise ConfigError(f, f"{key}.count", f"must not be negative, got {count}")
+        out["specular"] = Specular(
+            count=count,
+            radius_px=_number(sp.get("radius_px", 20.0), f, f"{key}.radius_px", positive=True),
+            level=_number(sp.get("level", 60.0), f, f"{key}.level", non_negative=True))
+    return Lighting(**out)
+
+
+def _evaluation(value: Any, f: str) -> Evaluation:
+    b = _block(value, f, "evaluation", optional=("flange_T_tool", "grid"))
+    out: dict[str, Any] = {}
+    if "flange_T_tool" in b:
+        out["flange_T_tool"] = _pose(b["flange_T_tool"], f, "evaluation.flange_T_tool")
+    if "grid" in b:
+        n, m = coerce(b["grid"], tuple[int, int], file=f, key="evaluation.grid")
+        if n < 2 or m < 2:
+            raise ConfigError(f, "evaluation.grid", f"needs at least 2 x 2 points, got {[n, m]}")
+        out["grid"] = (n, m)
+    return Evaluation(**out)
+
+
+def _work_object_v2(b: dict, f: str) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    if "background" in b:
+        key = "work_object.background"
+        bg = _block(b["background"], f, key, optional=("texture", "contrast"))
+        texture = coerce(bg.get("texture", "none"), Literal["none", "noise", "machined"], file=f,
+                         key=f"{key}.texture")
+        contrast = _number(bg.get("contrast", 0.1 if texture != "none" else 0.0), f,
+                           f"{key}.contrast", non_negative=True)
+        if contrast >= 1.0:
+            raise ConfigError(f, f"{key}.contrast", f"must be below 1, got {contrast}")
+        out["background"] = Background(texture=texture, contrast=contrast)
+    if "clutter" in b:
+        key = "work_object.clutter"
+        c = _block(b["clutter"], f, key, optional=("corners", "holes", "edges", "text",
+                                                   "min_distance_mm", "lookalikes"))
+        counts = {}
+        for name in ("corners", "holes", "edges", "text", "lookalikes"):
+            counts[name] = coerce(c.get(name, 0), int, file=f, key=f"{key}.{name}")
+            if counts[name] < 0:
+                raise ConfigError(f, f"{key}.{name}", f"must not be negative, got {counts[name]}")
+        if counts["lookalikes"] > counts["corners"]:
+            raise ConfigError(f, f"{key}.lookalikes", "cannot exceed the number of corners "
+                              f"({counts['corners']})")
+        out["clutter"] = Clutter(**counts, min_distance_mm=_number(
+            c.get("min_distance_mm", 40.0), f, f"{key}.min_distance_mm", non_negative=True))
+    if "feature_style" in b:
+        key = "work_object.feature_style"
+        st = _block(b["feature_style"], f, key, optional=("vertex_radius_mm", "height_mm"))
+        out["feature_style"] = FeatureStyle(
+            vertex_radius_mm=_number(st.get("vertex_radius_mm", 0.0), f,
+                                     f"{key}.vertex_radius_mm", non_negative=True),
+            height_mm=_number(st.get("height_mm", 0.0), f, f"{key}.height_mm"))
+        if abs(out["feature_style"].height_mm) > 20.0:
+            raise ConfigError(f, f"{key}.height_mm", "must be within +-20 mm")
+        if out["feature_style"].vertex_radius_mm > 5.0:
+            raise ConfigError(f, f"{key}.vertex_radius_mm", "must be at most 5 mm")
+    return out
+
+
 def _work_object(value: Any, f: str) -> SceneWorkObject:
-    b = _block(value, f, "work_object", required=("base_T_wobj", "features"))
+    b = _block(value, f, "work_object", required=("base_T_wobj", "features"),
+               optional=("background", "clutter", "feature_style"))
     pose = _pose(b["base_T_wobj"], f, "work_object.base_T_wobj")
     raw = b["features"]
     if not isinstance(raw, dict) or not raw:
@@ -282,7 +591,7 @@ def _work_object(value: Any, f: str) -> SceneWorkObject:
                               f"non-empty strings, got {name!r}")
         key = f"work_object.features.{name}"
         features[name] = np.array(coerce(xyz, tuple[float, float, float], file=f, key=key))
-    return SceneWorkObject(base_T_wobj=pose, features=features)
+    return SceneWorkObject(base_T_wobj=pose, features=features, **_work_object_v2(b, f))
 
 
 def _nominal(value: Any, f: str, work_object: SceneWorkObject) -> SceneNominal:
@@ -379,11 +688,58 @@ def _pose_mapping(transform: np.ndarray) -> dict[str, list[float]]:
     return {"xyz": [float(v) for v in xyz], "rpy_deg": [float(v) for v in rpy]}
 
 
+def version_2_mapping(scene: Scene) -> dict[str, dict[str, Any]]:
+    """The version-2 keys of ``scene`` that differ from their defaults, by block ("" = top)."""
+    cam, rob, wo = scene.camera, scene.robot, scene.work_object
+    out: dict[str, dict[str, Any]] = {"camera": {}, "robot": {}, "work_object": {}, "": {}}
+    for key in ("k2", "p1", "p2"):
+        if getattr(cam, key):
+            out["camera"][key] = float(getattr(cam, key))
+    if cam.focus_mm is not None:
+        out["camera"]["focus_mm"] = float(cam.focus_mm)
+    if cam.blur_per_mm_defocus:
+        out["camera"]["blur_per_mm_defocus"] = float(cam.blur_per_mm_defocus)
+    if cam.drifts:
+        out["camera"]["drift_per_run"] = {
+            "xyz_mm": [float(v) for v in cam.drift_xyz_mm],
+            "rpy_deg": [math.degrees(v) for v in cam.drift_rpy_rad]}
+    ke = rob.kinematic_error
+    if ke is not None:
+        if ke.dh_delta is not None:
+            rows = np.array(ke.dh_delta)
+            rows[:, 2:] = np.degrees(rows[:, 2:])
+            out["robot"]["kinematic_error"] = {"dh_delta": rows.tolist()}
+        else:
+            out["robot"]["kinematic_error"] = {
+                "length_sigma_mm": float(ke.length_sigma_mm),
+                "angle_sigma_deg": math.degrees(ke.angle_sigma_rad)}
+    if rob.settle_vibration is not None:
+        out["robot"]["settle_vibration"] = dataclasses.asdict(rob.settle_vibration)
+    if wo.background != Background():
+        out["work_object"]["background"] = dataclasses.asdict(wo.background)
+    if wo.clutter != Clutter():
+        out["work_object"]["clutter"] = dataclasses.asdict(wo.clutter)
+    if wo.feature_style != FeatureStyle():
+        out["work_object"]["feature_style"] = dataclasses.asdict(wo.feature_style)
+    light = scene.lighting
+    if light != Lighting():
+        out[""]["lighting"] = {"gain": list(light.gain), "offset": list(light.offset),
+                               "gradient": light.gradient, "vignetting": light.vignetting,
+                               "specular": dataclasses.asdict(light.specular)}
+    ev = scene.evaluation
+    if not np.allclose(ev.flange_T_tool, Evaluation().flange_T_tool) or ev.grid != (5, 5):
+        out[""]["evaluation"] = {"flange_T_tool": _pose_mapping(ev.flange_T_tool),
+                                 "grid": list(ev.grid)}
+    return {k: v for k, v in out.items() if v}
+
+
 def scene_to_mapping(scene: Scene) -> dict[str, Any]:
-    """The scene as a version-1 mapping, every key written (``parse_scene`` reads it back)."""
+    """The scene as a mapping, every key written (``parse_scene`` reads it back): version 1
+    when it uses nothing of version 2, else version 2."""
     cam, rob, wo, nom = scene.camera, scene.robot, scene.work_object, scene.nominal
-    return {
-        "wocfd_scene": SCENE_VERSION,
+    v2 = version_2_mapping(scene)
+    out = {
+        "wocfd_scene": 2 if v2 else 1,
         "seed": int(scene.seed),
         "camera": {
             "resolution": [int(cam.resolution[0]), int(cam.resolution[1])],
@@ -412,3 +768,6 @@ def scene_to_mapping(scene: Scene) -> dict[str, Any]:
             "extra_points": list(nom.extra_points),
         },
     }
+    for block, keys in v2.items():
+        (out[block] if block else out).update(keys)
+    return out

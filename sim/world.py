@@ -17,6 +17,20 @@ Repeatability. After every stop the actual flange pose is the commanded one with
 N(0, repeatability_mm^2) per base axis and a rotation N(0, repeatability_rad^2) per flange axis
 about the flange origin. Robot and image noise come from two child generators of one
 ``SeedSequence(scene.seed)``, so the number of images taken never changes the robot's draws.
+
+Version-2 effects (docs/scenes.md), each from its own child generator so that a version-1 scene
+draws exactly what it drew before:
+
+- kinematic error: the controller plans and reports with the nominal model; the flange really
+  is at the real arm's forward kinematics of the same joints (itri-7a6), or at the commanded
+  pose moved by a smooth error field ('free'); repeatability is added on top;
+- settle vibration: every stop starts a damped oscillation of the flange along a random
+  direction, ``A exp(-t/decay) sin(2 pi f t + phase)``, ``t`` from the stop; an image taken
+  ``settle_s`` later sees what is left of it;
+- mount drift: :meth:`SimWorld.next_run` moves the camera on its mount by up to
+  ``drift_per_run`` (uniform per axis), a random walk over the runs of one world;
+- the tool-point error (:meth:`SimWorld.tool_point_report`): where a tool commanded through a
+  frame really lands.
 """
 
 from __future__ import annotations
@@ -36,6 +50,9 @@ from wocfd.safety import MotionSpeed
 
 from . import kinematics
 from .scene import Scene, SceneCamera, default_scene, load_scene
+
+#: the child generators of SeedSequence(scene.seed), in this order (version 1 used the first two)
+_STREAMS = ("robot", "image", "kinematics", "vibration", "drift", "lighting")
 
 #: path samples of a planned move are at most this far apart (joint-limit and branch checks)
 PATH_STEP_MM = 5.0
@@ -191,17 +208,47 @@ class SimWorld:
         self.moves = 0
         self.frames = 0
         self._arm = kinematics.arm_for(scene.robot.model)
-        robot_seq, image_seq = np.random.SeedSequence(scene.seed).spawn(2)
-        self._robot_rng = np.random.default_rng(robot_seq)
-        self._image_rng = np.random.default_rng(image_seq)
+        rngs = {name: np.random.default_rng(seq) for name, seq in
+                zip(_STREAMS, np.random.SeedSequence(scene.seed).spawn(len(_STREAMS)))}
+        self._robot_rng = rngs["robot"]
+        self._image_rng = rngs["image"]
+        self._vibration_rng = rngs["vibration"]
+        self._drift_rng = rngs["drift"]
+        self._light_rng = rngs["lighting"]
+        self._real_arm, self._error_field = _kinematic_error(scene, rngs["kinematics"])
         self._lock = threading.RLock()
         self._render_lock = threading.Lock()
+        self._renderer = None
+        self.runs = 1
+        self._flange_T_camera = np.array(scene.camera.flange_T_camera, dtype=float)
         start = np.array(scene.robot.start, dtype=float)
         self._commanded = start
-        self._actual = start.copy()
         self._joints = None if self._arm is None else self._arm.inverse(start)
+        self._start_joints = None if self._joints is None else self._joints.copy()
+        self._actual = self._real_pose(start, self._joints)
+        self._stopped_at = self.clock.now()
+        self._shake: tuple[np.ndarray, float] | None = None
         self._moving = False
         self._sample = self._fresh_sample()
+
+    @property
+    def kinematic_error(self) -> np.ndarray | None:
+        """The real arm's DH deltas (6 x 4: da mm, dd mm, dalpha rad, dtheta rad); None when
+        the arm is its model or the robot is 'free'. Hidden truth, for tests."""
+        return None if self._real_arm is None else self._real_arm.dh_delta.copy()
+
+    def real_flange(self, commanded: np.ndarray, joints: np.ndarray | None = None
+                    ) -> np.ndarray:
+        """Where the flange really is (without repeatability or vibration) when the controller
+        puts it at ``commanded`` (with ``joints``: its joint vector; itri-7a6)."""
+        return self._real_pose(np.asarray(commanded, dtype=float), joints)
+
+    def _real_pose(self, commanded: np.ndarray, joints: np.ndarray | None) -> np.ndarray:
+        if self._real_arm is not None and joints is not None:
+            return self._real_arm.forward(joints)
+        if self._error_field is not None:
+            return self._error_field.real(commanded)
+        return commanded.copy()
 
     # robot as its controller sees it
     def reported_pose(self) -> np.ndarray:
@@ -315,10 +362,15 @@ class SimWorld:
             dr = self._robot_rng.normal(0.0, rob.repeatability_rad, 3)
             self._commanded = np.array(commanded, dtype=float)
             self._joints = None if joints is None else np.array(joints, dtype=float)
-            actual = self._commanded.copy()
+            actual = self._real_pose(self._commanded, self._joints)
             actual[:3, :3] = actual[:3, :3] @ geometry.rotvec_to_matrix(dr)
             actual[:3, 3] += dt
             self._actual = actual
+            self._stopped_at = self.clock.now()
+            if rob.settle_vibration is not None:
+                direction = self._vibration_rng.normal(size=3)
+                self._shake = (direction / np.linalg.norm(direction),
+                               float(self._vibration_rng.uniform(0.0, 2.0 * math.pi)))
             self.moves += 1
             if not self.faults.drop_feedback:
                 self._sample = self._fresh_sample()
@@ -329,7 +381,7 @@ class SimWorld:
 
         :raises CameraError: while ``faults.camera_lost`` is on
         """
-        from .render import render_view   # the renderer (vision branch); imported when used
+        from .render import SceneRenderer, render_view   # imported when used
 
         with self._lock:
             if self.faults.camera_lost:
@@ -338,10 +390,118 @@ class SimWorld:
             hidden = set(self.faults.hidden_features)
         features = {n: p for n, p in self.scene.work_object.features.items() if n not in hidden}
         with self._render_lock:
-            image = render_view(self.scene.camera, truth.camera_T_wobj, features,
-                                self._image_rng)
+            if SceneRenderer.needed(self.scene):
+                if self._renderer is None:
+                    self._renderer = SceneRenderer(self.scene)
+                image = self._renderer.render(self.scene.camera, truth.camera_T_wobj, features,
+                                              self._image_rng, self._light_rng)
+            else:
+                image = render_view(self.scene.camera, truth.camera_T_wobj, features,
+                                    self._image_rng)
             self.frames += 1
         return image
+
+    # runs
+    def next_run(self) -> None:
+        """A new calibration run begins in this world: the camera mount moves by up to
+        ``camera.drift_per_run`` (uniform per axis; translation in the flange frame, rotation
+        about the camera's own axes). Benchmarks and tests call it between runs."""
+        cam = self.scene.camera
+        with self._lock:
+            self.runs += 1
+            if not cam.drifts:
+                return
+            dt = self._drift_rng.uniform(-1.0, 1.0, 3) * np.array(cam.drift_xyz_mm)
+            dr = self._drift_rng.uniform(-1.0, 1.0, 3) * np.array(cam.drift_rpy_rad)
+            step = geometry.make_transform(geometry.rpy_to_matrix(*dr))
+            moved = self._flange_T_camera @ step
+            moved[:3, 3] += dt
+            self._flange_T_camera = moved
+
+    def vibration_offset(self, t: float | None = None) -> np.ndarray:
+        """The flange's displacement (mm, base frame) by the settle vibration ``t`` s after the
+        last stop (default: now)."""
+        vib = self.scene.robot.settle_vibration
+        with self._lock:
+            if vib is None or self._shake is None:
+                return np.zeros(3)
+            if t is None:
+                t = self.clock.now() - self._stopped_at
+            direction, phase = self._shake
+        if t < 0.0:
+            return np.zeros(3)
+        return direction * (vib.amplitude_mm * math.exp(-t / vib.decay_s)
+                            * math.sin(2.0 * math.pi * vib.frequency_hz * t + phase))
+
+    # scoring a result against the hidden truth
+    def score(self, base_T_wobj: np.ndarray, view1_base_R_flange: np.ndarray | None) -> dict:
+        """A calibrated frame against the hidden truth: ``truth_error`` (position mm,
+        orientation deg) and ``tool_point_error`` (:meth:`tool_point_report`; the approach
+        orientation is view 1's, or the start pose's when the run has none), with
+        ``excess_max_mm``: the worst designated point's error through the calibrated frame
+        minus through the true frame."""
+        pos, ang = geometry.frame_error(base_T_wobj, self.scene.work_object.base_T_wobj)
+        r = self.scene.robot.start[:3, :3] if view1_base_R_flange is None else view1_base_R_flange
+        tool = self.tool_point_report(base_T_wobj, r)
+        cal, true = tool["calibrated"]["points_mm"], tool["true_frame"]["points_mm"]
+        excess = [cal[k] - true[k] for k in cal if cal[k] is not None and true[k] is not None]
+        tool["excess_max_mm"] = max(excess) if excess else None
+        return {"truth_error": {"position_mm": pos, "orientation_deg": math.degrees(ang)},
+                "tool_point_error": tool}
+
+    # the tool-point error
+    def tool_point_report(self, base_T_wobj: np.ndarray, base_R_approach: np.ndarray) -> dict:
+        """Where a tool commanded through ``base_T_wobj`` really lands (see
+        :func:`tool_point_errors`), and the same through the true frame."""
+        return {"calibrated": self.tool_point_errors(base_T_wobj, base_R_approach),
+                "true_frame": self.tool_point_errors(self.scene.work_object.base_T_wobj,
+                                                     base_R_approach)}
+
+    def tool_point_errors(self, base_T_wobj: np.ndarray, base_R_approach: np.ndarray) -> dict:
+        """The tool ``evaluation.flange_T_tool`` (default 150 mm along the flange z) is commanded
+        through ``base_T_wobj`` onto each designated point and onto a grid over the part (the
+        designated points' bounding box in the work-object XY plane), the flange with
+        orientation ``base_R_approach`` (view 1's); the controller solves the joints with its
+        nominal model, the real arm moves (no repeatability). The error is the distance from
+        where the tool tip really is to where the point really is, mm. Points the arm cannot
+        reach are counted, not scored."""
+        scene = self.scene
+        tool = np.asarray(scene.evaluation.flange_T_tool, dtype=float)
+        wobj_true = np.asarray(scene.work_object.base_T_wobj, dtype=float)
+        spec = scene.work_object_spec()
+        points = {p.name: p.nominal_mm for p in spec.points}
+        xy = np.array([p[:2] for p in points.values()])
+        n, m = scene.evaluation.grid
+        gx = np.linspace(xy[:, 0].min(), xy[:, 0].max(), n)
+        gy = np.linspace(xy[:, 1].min(), xy[:, 1].max(), m)
+        z = float(np.mean([p[2] for p in points.values()]))
+        grid = [np.array([x, y, z]) for y in gy for x in gx]
+        r_tool = np.asarray(base_R_approach, dtype=float) @ tool[:3, :3]
+        unreachable = 0
+
+        def land(p_wobj: np.ndarray) -> float | None:
+            nonlocal unreachable
+            target = geometry.make_transform(r_tool, geometry.transform_points(base_T_wobj,
+                                                                               p_wobj))
+            flange = target @ geometry.invert(tool)
+            joints = None
+            if self._arm is not None:
+                try:
+                    joints = self._arm.inverse(flange, self._start_joints)
+                except kinematics.UnreachableError:
+                    unreachable += 1
+                    return None
+            tip = (self._real_pose(flange, joints) @ tool)[:3, 3]
+            return float(np.linalg.norm(tip - geometry.transform_points(wobj_true, p_wobj)))
+
+        at_points = {name: land(p) for name, p in points.items()}
+        at_grid = [e for e in (land(p) for p in grid) if e is not None]
+        scored = [e for e in at_points.values() if e is not None]
+        return {"points_mm": at_points,
+                "points_max_mm": max(scored) if scored else None,
+                "grid_mean_mm": float(np.mean(at_grid)) if at_grid else None,
+                "grid_max_mm": float(np.max(at_grid)) if at_grid else None,
+                "unreachable": unreachable}
 
     # hidden truth
     @property
@@ -352,8 +512,29 @@ class SimWorld:
             return self._truth()
 
     def _truth(self) -> Truth:
-        return Truth(self._actual.copy(), np.array(self.scene.camera.flange_T_camera),
+        actual = self._actual.copy()
+        if self._shake is not None:
+            actual[:3, 3] += self.vibration_offset()
+        return Truth(actual, self._flange_T_camera.copy(),
                      np.array(self.scene.work_object.base_T_wobj), self.scene.camera)
+
+
+def _kinematic_error(scene: Scene, rng: np.random.Generator):
+    """(real 7A6 or None, error field or None) of the scene's ``robot.kinematic_error``."""
+    ke = scene.robot.kinematic_error
+    if ke is None:
+        return None, None
+    if scene.robot.model == "itri-7a6":
+        delta = ke.dh_delta if ke.dh_delta is not None else \
+            kinematics.draw_dh_delta(rng, ke.length_sigma_mm, ke.angle_sigma_rad)
+        return kinematics.RealItri7A6(delta), None
+    if ke.dh_delta is not None:   # a 'free' robot: the rows' rms as the sigmas
+        d = np.asarray(ke.dh_delta)
+        lengths = float(np.sqrt(np.mean(d[:, :2] ** 2)))
+        angles = float(np.sqrt(np.mean(d[:, 2:] ** 2)))
+    else:
+        lengths, angles = ke.length_sigma_mm, ke.angle_sigma_rad
+    return None, kinematics.SmoothErrorField(rng, lengths, angles)
 
 
 # --- the registry of named worlds ------------------------------------------------------------

@@ -252,7 +252,7 @@ def test_scene_errors_name_file_key_and_reason(path, value, key, reason):
 
 
 def test_a_newer_scene_version_is_refused_with_a_clear_message():
-    m = edit("wocfd_scene", 2)
+    m = edit("wocfd_scene", 3)
     m["camera"]["some_future_key"] = 1            # the version is checked first
     with pytest.raises(ConfigError) as info:
         parse_scene(m, "new.yaml")

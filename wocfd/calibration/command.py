@@ -84,17 +84,26 @@ def run(args: argparse.Namespace) -> int:
     if scene is not None:
         pos, ang = geometry.frame_error(result.base_T_wobj, scene.work_object.base_T_wobj)
         out["truth_error"] = {"position_mm": round(pos, 6), "orientation_deg": round(math.degrees(ang), 6)}
+        out["tool_point_error"] = _sim_world().score(
+            result.base_T_wobj, result.camera_calibration.view1_base_R_flange)["tool_point_error"]
     if args.json:
         json.dump(out, sys.stdout, indent=2)
         sys.stdout.write("\n")
     else:
         print(summary(result, out.get("truth_error")))
+        if "tool_point_error" in out:
+            print(tool_point_line(out["tool_point_error"]))
     return 0
 
 
 def _replace(params: CalibrationParams, **changes) -> CalibrationParams:
     import dataclasses
     return dataclasses.replace(params, **changes)
+
+
+def _sim_world():
+    from ..sim.world import get_world
+    return get_world("calibrate-cli")
 
 
 def _sim_cell(args):
@@ -145,3 +154,15 @@ def summary(result: CalibrationResult, truth: dict | None) -> str:
     if truth:
         lines.append(f"  truth error  {truth['position_mm']:.4f} mm, {truth['orientation_deg']:.4f} deg")
     return "\n".join(lines)
+
+
+def tool_point_line(tool: dict) -> str:
+    """One line of the simulator's tool-point error: designated points (max) and the grid (mean
+    / max), through the calibrated frame and through the true one."""
+    def mm(v):
+        return "n/a" if v is None else f"{v:.4f}"
+    c, t = tool["calibrated"], tool["true_frame"]
+    return (f"  tool point   designated max {mm(c['points_max_mm'])} mm (true frame "
+            f"{mm(t['points_max_mm'])}), grid mean/max {mm(c['grid_mean_mm'])}/"
+            f"{mm(c['grid_max_mm'])} mm (true frame {mm(t['grid_mean_mm'])}/"
+            f"{mm(t['grid_max_mm'])})")
