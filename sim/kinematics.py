@@ -358,8 +358,9 @@ class SmoothErrorField:
             tilt = rng.normal(size=(n, 3))
             phase = rng.uniform(0.0, 2.0 * math.pi, size=n)
             amplitude = rng.normal(size=(n, 3))
-            # sum of n unit waves with normal amplitudes: rms per axis sqrt(n / 2)
-            return k, tilt, phase, amplitude / math.sqrt(n / 2.0)
+            # a sum of waves a_k sin(.) has the rms sqrt(sum a_k^2 / 2): make it 1 per axis,
+            # so that every draw has the stated size
+            return k, tilt, phase, amplitude / np.sqrt(np.sum(amplitude ** 2, axis=0) / 2.0)
 
         self._t = waves()
         self._r = waves()

@@ -1,5 +1,6 @@
 """Random, feasible scenes for the benchmark: ``random_scene(seed)`` is the same scene for the
-same seed on every machine.
+same seed on every machine; ``realistic_scene(seed)`` is that cell with a real cell's
+imperfections (scene format 2) at the levels of :data:`REALISTIC`.
 
 What varies (uniform unless stated): camera tilt 10-25 deg from the flange axis towards any
 azimuth, its centre 40-100 mm off the flange axis on the opposite side and 20-60 mm along it, any
@@ -24,6 +25,7 @@ generator, so the result depends on the seed alone. With the 7A6's short reach a
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import tempfile
@@ -176,7 +178,8 @@ def _path(start: np.ndarray, end: np.ndarray) -> list[np.ndarray]:
 
 
 def write_scene(scene: Scene, path) -> None:
-    """Write ``scene`` as a version-1 scene file (atomically: temp file, fsync, rename)."""
+    """Write ``scene`` as a scene file, version 1 unless it uses version 2 (atomically: temp
+    file, fsync, rename)."""
     path = Path(path)
     text = (f"# wocfd scene {scene.name}, written by wocfd.sim.random_scenes\n"
             + yaml.safe_dump(scene_to_mapping(scene), sort_keys=False))
@@ -190,3 +193,64 @@ def write_scene(scene: Scene, path) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+# --- the realistic world ---------------------------------------------------------------------
+
+#: the levels of ``realistic_scene`` (docs/benchmarks.md states them; uniform draws per scene)
+REALISTIC = {
+    "length_sigma_mm": 0.05,           # a calibrated industrial arm
+    "angle_sigma_deg": 0.01,
+    "vibration_amplitude_mm": (0.05, 0.2),
+    "vibration_frequency_hz": (5.0, 15.0),
+    "vibration_decay_s": (0.05, 0.1),
+    "k1": (-0.15, 0.05), "k2": (-0.05, 0.05), "p": (-0.001, 0.001),
+    "focus_mm": (230.0, 290.0), "blur_per_mm_defocus": 0.02,
+    "drift_xyz_mm": 0.02, "drift_rpy_deg": 0.01,
+    "gain": (0.7, 1.2), "offset": (-20.0, 20.0), "gradient": 0.3, "vignetting": 0.25,
+    "specular": {"count": 3, "radius_px": 40.0, "level": 60.0},
+    "contrast": (0.03, 0.08),
+    "clutter": {"corners": 4, "lookalikes": 1, "holes": 4, "edges": 3, "text": 2,
+                "min_distance_mm": 40.0},
+    "vertex_radius_mm": (0.1, 0.3), "height_mm": (-0.1, 0.05),
+}
+
+
+def realistic_scene(seed: int) -> Scene:
+    """:func:`random_scene` of ``seed`` (the same cell geometry) with a real cell's
+    imperfections at the :data:`REALISTIC` levels: a calibrated industrial arm (DH errors
+    0.05 mm / 0.01 deg sigma) that vibrates after each stop, a lens with k1, k2, p1, p2 and a
+    fixed focus, a mount that drifts between runs, shop lighting with reflections, a machined
+    plate with clutter (one clutter cusp shaped like a designated one) and rounded corners that
+    stand slightly above or below the plate."""
+    from .scene import (Background, Clutter, FeatureStyle, KinematicError, Lighting, Specular,
+                        Vibration)
+    base = random_scene(seed)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x2EA1]))
+    lv = REALISTIC
+
+    def u(bounds):
+        return float(rng.uniform(*bounds))
+
+    deg = math.radians
+    camera = dataclasses.replace(
+        base.camera, k1=u(lv["k1"]), k2=u(lv["k2"]), p1=u(lv["p"]), p2=u(lv["p"]),
+        focus_mm=u(lv["focus_mm"]), blur_per_mm_defocus=lv["blur_per_mm_defocus"],
+        drift_xyz_mm=(lv["drift_xyz_mm"],) * 3, drift_rpy_rad=(deg(lv["drift_rpy_deg"]),) * 3)
+    robot = dataclasses.replace(
+        base.robot,
+        kinematic_error=KinematicError(length_sigma_mm=lv["length_sigma_mm"],
+                                       angle_sigma_rad=deg(lv["angle_sigma_deg"])),
+        settle_vibration=Vibration(amplitude_mm=u(lv["vibration_amplitude_mm"]),
+                                   frequency_hz=u(lv["vibration_frequency_hz"]),
+                                   decay_s=u(lv["vibration_decay_s"])))
+    work_object = dataclasses.replace(
+        base.work_object,
+        background=Background(texture="machined", contrast=u(lv["contrast"])),
+        clutter=Clutter(**lv["clutter"]),
+        feature_style=FeatureStyle(vertex_radius_mm=u(lv["vertex_radius_mm"]),
+                                   height_mm=u(lv["height_mm"])))
+    lighting = Lighting(gain=lv["gain"], offset=lv["offset"], gradient=lv["gradient"],
+                        vignetting=lv["vignetting"], specular=Specular(**lv["specular"]))
+    return dataclasses.replace(base, camera=camera, robot=robot, work_object=work_object,
+                               lighting=lighting, version=2, source=f"realistic-{seed}")

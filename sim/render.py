@@ -456,8 +456,9 @@ def plate_texture(scene: Any, layout: ClutterLayout, from_below: bool = False
                   ) -> tuple[np.ndarray, np.ndarray] | None:
     """The plate's surface as a texture of relative brightness (float32, 1 = plain plate) over
     the part, and the work-object xy (mm) of its texel (0, 0); None when the plate is plain.
-    ``from_below``: the plate is seen from its -z side, so text is engraved mirrored in xy (it
-    reads right from the camera)."""
+    ``from_below``: the plate is seen from its -z side. Text is engraved so that it reads right
+    from the camera's side (texture rows run along +y, which a camera on the +z side sees
+    upwards)."""
     wo = scene.work_object
     bg = wo.background
     if bg.texture == "none" and not (layout.holes or layout.grooves or layout.text):
@@ -506,12 +507,17 @@ def plate_texture(scene: Any, layout: ClutterLayout, from_below: bool = False
                          np.uint8)
         cv2.putText(patch, label, (0, int(height / TEXEL_MM * 1.3)), cv2.FONT_HERSHEY_SIMPLEX,
                     scale, 255, max(1, int(round(0.4 / TEXEL_MM))), cv2.LINE_AA)
-        if from_below:
+        if not from_below:
             patch = patch[::-1].copy()
         turn = cv2.getRotationMatrix2D((0.0, 0.0), math.degrees(angle), 1.0)
         turn[:, 2] = (np.asarray(p) - origin) / TEXEL_MM
         ink = np.maximum(ink, cv2.warpAffine(patch, turn, (w, h)))
     _composite(tex, level, ink, TEXT_GREY / PLATE_GREY)
+    # the texture fades into the plain plate over its outer 20 mm (no edge where it ends)
+    ramp = int(20.0 / TEXEL_MM)
+    fade_x = np.clip(np.minimum(np.arange(w), np.arange(w)[::-1]) / ramp, 0.0, 1.0)
+    fade_y = np.clip(np.minimum(np.arange(h), np.arange(h)[::-1]) / ramp, 0.0, 1.0)
+    tex = 1.0 + (tex - 1.0) * (fade_y[:, None] * fade_x[None, :]).astype(np.float32)
     return cv2.GaussianBlur(tex, (0, 0), 0.6), origin
 
 

@@ -6,9 +6,10 @@ version-1 example). Version 2 adds a real cell's imperfections (kinematic error,
 terms, defocus, mount drift, lighting, texture, clutter, feature style) and the tool used for the
 tool-point error; every one defaults to version-1 behaviour. Every key is checked: an unknown
 key, a missing required key, a value of the wrong type or range, a version-2 key in a version-1
-file, a newer ``wocfd_scene`` version and designated points that name no feature are each a :class:`~wocfd.errors.ConfigError` naming the file, the dotted key and the
-reason. Poses are ``{xyz: [x, y, z], rpy_deg: [roll, pitch, yaw]}`` (mm, degrees) with
-R = Rz(yaw) Ry(pitch) Rx(roll). Inside, lengths are mm and angles radians.
+file, a newer ``wocfd_scene`` version and designated points that name no feature are each a
+:class:`~wocfd.errors.ConfigError` naming the file, the dotted key and the reason. Poses are
+``{xyz: [x, y, z], rpy_deg: [roll, pitch, yaw]}`` (mm, degrees) with R = Rz(yaw) Ry(pitch)
+Rx(roll). Inside, lengths are mm and angles radians.
 """
 
 from __future__ import annotations

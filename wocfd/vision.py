@@ -58,6 +58,8 @@ _MAX_STATION_PX = 120.0        # farthest station along a leg
 _MIN_STATIONS = 12
 _MAX_CURVATURE = 1.0 / 400.0   # 1/px; a leg bending more is an arc (distortion bends far less)
 _SHARPNESS_TOL = 0.12          # |dark fraction at the vertex - opening / 2 pi| allowed
+_MAX_ROUNDING_PX = 3.0         # a rounded or blunted tip: that darkness within this inside
+_MID_WINDOW = 9                # stations averaged for the local edge level
 _DUPLICATE_PX = 4.0
 #: how far a refined vertex may lie from its coarse seed beyond the seed's own scale
 _SEED_SLACK_PX = 8.0
@@ -496,10 +498,26 @@ def _refine(grey: np.ndarray, seed: _Seed) -> Detection:
     if contrast < MIN_CONTRAST:
         raise _Rejected(f"contrast {contrast:.0f}")
     dark_fraction = (light - _bilinear(grey, vertex)) / contrast
-    sharpness_error = abs(dark_fraction - opening / (2.0 * math.pi))
-    if sharpness_error > _SHARPNESS_TOL:
+    expected = opening / (2.0 * math.pi)
+    sharpness_error = abs(dark_fraction - expected)
+    if dark_fraction < expected - _SHARPNESS_TOL:
+        # A real corner is rounded (or blunted): its legs meet just outside the dark region.
+        # Accept it when the darkness expected at a sharp vertex is reached within
+        # _MAX_ROUNDING_PX inside, along the bisector; the vertex stays where the legs meet.
+        inward = (dirs[0] + dirs[1]) / max(float(np.linalg.norm(dirs[0] + dirs[1])), 1e-9)
+        for depth in np.arange(0.25, _MAX_ROUNDING_PX + 1e-9, 0.25):
+            inside = (light - _bilinear(grey, vertex + depth * inward)) / contrast
+            if inside >= expected - _SHARPNESS_TOL:
+                sharpness_error = min(_SHARPNESS_TOL, sharpness_error) * (
+                    1.0 + depth / _MAX_ROUNDING_PX)
+                break
+        else:
+            raise _Rejected(f"not sharp: dark fraction {dark_fraction:.2f} at the vertex, "
+                            f"{expected:.2f} expected (and not within "
+                            f"{_MAX_ROUNDING_PX:.0f} px inside)")
+    elif sharpness_error > _SHARPNESS_TOL:
         raise _Rejected(f"not sharp: dark fraction {dark_fraction:.2f} at the vertex, "
-                        f"{opening / (2.0 * math.pi):.2f} expected")
+                        f"{expected:.2f} expected")
 
     residual = math.sqrt((fits[0].rms ** 2 + fits[1].rms ** 2) / 2.0)
     legs = (fits[0].far, fits[1].far)
@@ -677,7 +695,7 @@ def _fit_one_leg(profiles, t, s, bend, vertex, direction, normal, follow, trunca
     contrast = light - dark
     if contrast < MIN_CONTRAST:
         raise _Rejected(f"leg {k}: edge contrast {contrast:.0f}")
-    offsets, slopes, valid = _crossings(profiles, t, (light + dark) / 2.0, contrast)
+    offsets, slopes, valid = _crossings(profiles, t, _local_mid(profiles), contrast)
     if follow is not None:
         valid &= (np.abs(offsets)
                   <= follow.tolerance + 0.01 * np.maximum(s - follow.known, 0.0))
@@ -757,10 +775,25 @@ def _end_of_run(ok: np.ndarray, misses: int = 3) -> int:
     return len(ok) if len(hits) == 0 else int(good[0] + hits[0])
 
 
-def _crossings(profiles: np.ndarray, t: np.ndarray, mid: float, contrast: float):
-    """Per profile: offset of the downward crossing of ``mid`` nearest the profile's centre
-    (linear between samples), the slope there, and whether the profile is a clean edge."""
-    above = profiles >= mid
+def _local_mid(profiles: np.ndarray) -> np.ndarray:
+    """Per profile, the grey level halfway between its own light and dark ends, averaged over
+    ``_MID_WINDOW`` neighbouring stations: under uneven light (a gradient, vignetting, a
+    reflection next to the leg) the edge is where the local levels cross, not a global one."""
+    ends = (profiles[:, :3].mean(axis=1) + profiles[:, -3:].mean(axis=1)) / 2.0
+    n = min(_MID_WINDOW, len(ends))
+    if n < 2:
+        return ends.astype(np.float32)
+    kernel = np.ones(n) / n
+    padded = np.pad(ends, (n // 2, n - 1 - n // 2), mode="edge")
+    return np.convolve(padded, kernel, mode="valid").astype(np.float32)
+
+
+def _crossings(profiles: np.ndarray, t: np.ndarray, mid, contrast: float):
+    """Per profile: offset of the downward crossing of ``mid`` (one level, or one per
+    profile) nearest the profile's centre (linear between samples), the slope there, and
+    whether the profile is a clean edge."""
+    mid = np.broadcast_to(np.asarray(mid, dtype=np.float32), (len(profiles),))
+    above = profiles >= mid[:, None]
     down = above[:, :-1] & ~above[:, 1:]
     # Among several crossings (only possible inside the blurred step) take the central one.
     centrality = np.where(down, -np.abs(t[:-1]), -np.inf)

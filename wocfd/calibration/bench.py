@@ -29,6 +29,10 @@ def register(subparsers) -> None:
                    help="comma-separated procedures to run (default: improved,paper)")
     p.add_argument("--jobs", type=int, default=1, help="parallel worker processes (default 1)")
     p.add_argument("--json", metavar="FILE", help="also write every run's numbers to FILE")
+    p.add_argument("--world", choices=("clean", "realistic"), default="clean",
+                   help="clean: the random scenes as they are (default); realistic: the same "
+                        "cells with a real cell's imperfections (docs/benchmarks.md), two runs "
+                        "each, scored by the tool-point error")
     p.set_defaults(func=run)
 
 
@@ -127,6 +131,8 @@ def _reason_kind(reason: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    if getattr(args, "world", "clean") == "realistic":
+        return run_realistic(args)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     unknown = [m for m in methods if m not in METHODS]
     if unknown or not methods:
@@ -148,6 +154,32 @@ def run(args: argparse.Namespace) -> int:
     print(f"wocfd bench --scenes {args.scenes} --seed {args.seed} --methods {','.join(methods)}"
           f" ({wall:.0f} s wall)\n")
     print(report(runs, methods))
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as f:
+            json.dump(runs, f, indent=1)
+    return 0
+
+
+def run_realistic(args: argparse.Namespace) -> int:
+    """``--world realistic``: the improved procedure in realistic scenes (sim.realistic_bench)."""
+    from ..sim import realistic_bench
+    seeds = [args.seed + i for i in range(args.scenes)]
+    t0 = time.perf_counter()
+    if args.jobs > 1:
+        with ProcessPoolExecutor(args.jobs) as pool:
+            runs = [r for rows in pool.map(realistic_bench.run_scene, seeds) for r in rows]
+    else:
+        runs = []
+        for k, seed in enumerate(seeds, 1):
+            rows = realistic_bench.run_scene(seed)
+            runs += rows
+            print(f"wocfd bench: {k}/{len(seeds)} realistic scene {seed}: "
+                  + ", ".join(f"{r['run']} {r['outcome']}" for r in rows),
+                  file=sys.stderr, flush=True)
+    wall = time.perf_counter() - t0
+    print(f"wocfd bench --world realistic --scenes {args.scenes} --seed {args.seed}"
+          f" ({wall:.0f} s wall)\n")
+    print(realistic_bench.report(runs))
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:
             json.dump(runs, f, indent=1)

@@ -1,0 +1,160 @@
+"""The realistic benchmark of ``wocfd bench --world realistic``: whole calibrations in
+``realistic_scene(seed)`` worlds, scored against the hidden truth.
+
+Each scene is calibrated twice in one world: run 1 from scratch, then (after the camera mount
+drifted, :meth:`SimWorld.next_run`) run 2 with run 1's cached camera calibration, as a cell
+recalibrating a new part would. A run is one of
+
+- *calibrated*: a result, and the tool commanded through it lands within ``WRONG_MM`` of where
+  it lands through the true frame, at every designated point and grid point;
+- *refused*: a :class:`~wocfd.errors.CalibrationError` naming the step and the cause (clean);
+- *silent wrong answer*: a result whose tool-point error exceeds the true frame's by more than
+  ``WRONG_MM`` somewhere (what the issue forbids);
+- *crash*: any other exception (a bug; not clean).
+
+Frame errors are against the hidden truth; with kinematic errors no frame in the controller's
+coordinates can match it, which is why the tool-point error is scored against the true frame's.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import traceback
+
+import numpy as np
+
+#: a result whose tool lands this much further from a point than through the true frame is wrong
+WRONG_MM = 0.25
+RUNS = ("run 1", "run 2")
+
+
+def run_scene(seed: int, method: str = "improved") -> list[dict]:
+    """Both runs of realistic scene ``seed``: one dict of numbers per run."""
+    from wocfd.calibration.engine import calibrate
+    from wocfd.calibration.model import CalibrationParams
+    from wocfd.errors import CalibrationError
+
+    from .plugins import SimCamera, SimRobot
+    from .random_scenes import realistic_scene
+    from .world import create_world, drop_world
+
+    scene = realistic_scene(seed)
+    name = f"bench-realistic-{seed}-{method}"
+    drop_world(name)
+    world = create_world(name, scene)
+    robot, camera = SimRobot(world=name), SimCamera(world=name)
+    robot.connect()
+    camera.open()
+    out, cached = [], None
+    try:
+        for run in RUNS:
+            if run != RUNS[0]:
+                world.next_run()
+            row = {"seed": seed, "method": method, "run": run}
+            try:
+                result = calibrate(robot, camera, scene.work_object_spec(),
+                                   CalibrationParams(method=method), camera_calibration=cached)
+            except CalibrationError as err:
+                row.update(outcome="refused", reason=str(err), code=err.code)
+                out.append(row)
+                continue
+            except Exception as err:   # a bug: counted, shown, never hidden
+                row.update(outcome="crash", reason=f"{type(err).__name__}: {err}",
+                           trace=traceback.format_exc(limit=3))
+                out.append(row)
+                continue
+            cached = cached or result.camera_calibration
+            row.update(_score(world, result))
+            out.append(row)
+    finally:
+        drop_world(name)
+    return out
+
+
+def _score(world, result) -> dict:
+    cal = result.camera_calibration
+    score = world.score(result.base_T_wobj, cal.view1_base_R_flange)
+    tool = score["tool_point_error"]
+    c, t = tool["calibrated"], tool["true_frame"]
+    excess_points = tool["excess_max_mm"]
+    excess_grid = (c["grid_max_mm"] - t["grid_max_mm"]
+                   if c["grid_max_mm"] is not None and t["grid_max_mm"] is not None else None)
+    worst = max(v for v in (excess_points, excess_grid) if v is not None) \
+        if excess_points is not None or excess_grid is not None else math.inf
+    s = result.stats
+    pos = score["truth_error"]["position_mm"]
+    return {
+        "outcome": "wrong" if worst > WRONG_MM else "calibrated",
+        "position_mm": pos, "orientation_deg": score["truth_error"]["orientation_deg"],
+        "uncertainty_mm": result.uncertainty_mm,
+        "within_bound": pos <= result.uncertainty_mm,
+        "tool_points_max_mm": c["points_max_mm"], "tool_points_true_max_mm": t["points_max_mm"],
+        "tool_excess_mm": excess_points, "tool_grid_mean_mm": c["grid_mean_mm"],
+        "tool_grid_true_mean_mm": t["grid_mean_mm"], "tool_grid_excess_mm": excess_grid,
+        "moves": s.moves, "images": s.images, "robot_time_s": s.robot_time_s,
+        "compute_time_s": s.compute_time_s,
+        "vision_ms_per_frame": 1e3 * s.vision_time_s / max(1, s.images),
+    }
+
+
+def _stats(values) -> str:
+    a = np.asarray([v for v in values if v is not None], dtype=float)
+    if a.size == 0:
+        return "-"
+    return f"{a.mean():.4f} / {np.percentile(a, 95):.4f} / {a.max():.4f}"
+
+
+ROWS = [
+    ("frame position error (mm)", "position_mm"),
+    ("frame orientation error (deg)", "orientation_deg"),
+    ("tool-point error at the designated points, max per run (mm)", "tool_points_max_mm"),
+    ("... the same through the true frame (mm)", "tool_points_true_max_mm"),
+    ("... calibrated minus true frame, worst point (mm)", "tool_excess_mm"),
+    ("tool-point error over the 5x5 grid, mean per run (mm)", "tool_grid_mean_mm"),
+    ("... the same through the true frame (mm)", "tool_grid_true_mean_mm"),
+    ("moves", "moves"),
+    ("images", "images"),
+    ("robot time (s)", "robot_time_s"),
+    ("compute time (s)", "compute_time_s"),
+    ("vision time per frame (ms)", "vision_ms_per_frame"),
+]
+
+
+def report(runs: list[dict]) -> str:
+    """The realistic benchmark table (Markdown): outcomes, then mean / p95 / max of each
+    quantity over the runs that calibrated (silent wrong answers included, so they show)."""
+    by = {r: [x for x in runs if x["run"] == r] for r in RUNS}
+    head = "| quantity | " + " | ".join(f"{r}: mean / p95 / max" for r in RUNS) + " |"
+    lines = [head, "|---|" + "---|" * len(RUNS)]
+
+    def share(rows, outcome):
+        n = sum(1 for x in rows if x["outcome"] == outcome)
+        return f"{n}/{len(rows)} ({100 * n / max(1, len(rows)):.0f} %)"
+
+    for label, outcome in (("calibrated", "calibrated"), ("refused with a named cause", "refused"),
+                           ("silent wrong answers", "wrong"), ("crashes", "crash")):
+        lines.append(f"| {label} | " + " | ".join(share(by[r], outcome) for r in RUNS) + " |")
+    lines.append("| frame error within its stated 95 % bound | " + " | ".join(
+        f"{sum(1 for x in by[r] if x.get('within_bound'))}/"
+        f"{sum(1 for x in by[r] if 'within_bound' in x)}" for r in RUNS) + " |")
+    for label, key in ROWS:
+        cells = [_stats(x.get(key) for x in by[r] if x["outcome"] in ("calibrated", "wrong"))
+                 for r in RUNS]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    others = [x for x in runs if x["outcome"] in ("refused", "crash", "wrong")]
+    if others:
+        lines += ["", "Refusals, silent wrong answers and crashes, by run and cause (scene seeds):"]
+        groups: dict[tuple[str, str, str], list[int]] = {}
+        for x in others:
+            cause = _kind(x.get("reason", f"tool-point excess {x.get('tool_excess_mm')}"))
+            groups.setdefault((x["run"], x["outcome"], cause), []).append(x["seed"])
+        for (run, outcome, cause), seeds in sorted(groups.items(), key=lambda kv: -len(kv[1])):
+            lines.append(f"- {run}, {outcome}, {len(seeds)} x {cause} "
+                         f"({', '.join(map(str, seeds))})")
+    return "\n".join(lines)
+
+
+def _kind(reason: str) -> str:
+    """A cause without the numbers that differ from scene to scene."""
+    return re.sub(r"\(?-?\d+(\.\d+)?(, -?\d+(\.\d+)?)*\)?( (mm|deg|px))?", "N", reason)
