@@ -1,5 +1,5 @@
 # The default scene of `wocfd calibrate --sim` and of the sim plugins: the example of the
-# scene-file README (/work/shared/scenes/README.md), seed 42, with the robot starting 50 mm lower
+# scene-file reference (docs/scenes.md, format 1), seed 42, with the robot starting 50 mm lower
 # (z 400 instead of 450): from 450 the x-axis point's view is outside the 7A6's reach.
 wocfd_scene: 1                 # required, schema version
 seed: 42                       # every random draw (noise, repeatability) comes from this seed
