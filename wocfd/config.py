@@ -48,12 +48,15 @@ class ServerConfig:
     allow: tuple[str, ...] = ("127.0.0.0/8", "::1/128")
     terminator: Literal["CRLF", "CR", "LF"] = "CRLF"
     max_clients: int = 16
+    max_clients_per_address: int = 8
 
     def __post_init__(self):
         if not 0 <= self.port <= 65535:
             raise ValueError(f"port must be 0..65535, got {self.port}")
         if self.max_clients < 1:
             raise ValueError("max_clients must be at least 1")
+        if self.max_clients_per_address < 1:
+            raise ValueError("max_clients_per_address must be at least 1")
         try:
             ipaddress.ip_address(self.bind)
         except ValueError:

@@ -424,7 +424,8 @@ class Daemon:
             if self.server is not None:
                 self.server.reconfigure(networks=new.server.networks,
                                         terminator=new.server.terminator_bytes,
-                                        max_clients=new.server.max_clients)
+                                        max_clients=new.server.max_clients,
+                                        max_clients_per_address=new.server.max_clients_per_address)
             if self.cli_log_level is None:
                 logging.getLogger().setLevel(new.log_level.upper())
                 if self.worker is not None:
@@ -456,7 +457,8 @@ class Daemon:
         cfg = self.config.server
         self.server = CommandServer(CommandProcessor(self), bind=cfg.bind, port=cfg.port,
                                     networks=cfg.networks, terminator=cfg.terminator_bytes,
-                                    max_clients=cfg.max_clients)
+                                    max_clients=cfg.max_clients,
+                                    max_clients_per_address=cfg.max_clients_per_address)
         for sig, reason in ((signal.SIGTERM, "SIGTERM"), (signal.SIGINT, "SIGINT")):
             loop.add_signal_handler(sig, self.request_stop, reason)
         loop.add_signal_handler(signal.SIGHUP, self.reload)

@@ -10,9 +10,11 @@ functions; :class:`CommandProcessor` maps requests onto a :class:`Backend` (the 
 from __future__ import annotations
 
 import asyncio
+import errno
 import ipaddress
 import logging
 import math
+import os
 import re
 import socket
 import time
@@ -77,6 +79,11 @@ class LineSplitter:
         self.limit = limit
         self._buf = bytearray()
         self._discarding = 0  # bytes of an over-long line discarded so far
+
+    @property
+    def pending(self) -> bool:
+        """Part of a line was received and its end not yet."""
+        return bool(self._buf) or bool(self._discarding)
 
     def feed(self, data: bytes) -> list[bytes | Rejected]:
         out: list[bytes | Rejected] = []
@@ -219,6 +226,31 @@ def result_fields(base_T_wobj: np.ndarray) -> list[str]:
     return [fixed(v, 3) for v in xyz] + [fixed(v, 4) for v in rpy]
 
 
+def _looks_like_pose(item: bytes | Rejected) -> bool:
+    """A line meant as POSE (whatever else is wrong with it): its reply must be a tuple, the
+    only thing a UR program's ``socket_read_ascii_float`` can read."""
+    data = item.data if isinstance(item, Rejected) else item
+    head = bytes(data[:16]).lstrip().upper()
+    return head.startswith(b"POSE") and head[4:5] in (b"", b",", b" ", b"\t")
+
+
+def safe_reply(reply: str, pose: bool = False) -> str:
+    """Every reply as the protocol promises it: printable ASCII, at most 79 characters. A text
+    from elsewhere (a URL, an OS message) has its other characters replaced by ``?``; an OK
+    reply that does not fit (an absurd stored value) becomes an error, never a cut number."""
+    text = "".join(c if " " <= c <= "~" else "?" for c in reply)
+    if len(text) <= _REPLY_LIMIT:
+        return text
+    if pose or text.startswith("("):
+        return pose_tuple(None, 13)
+    if text.startswith("ER,"):
+        return text[:_REPLY_LIMIT]
+    verb = echo_verb(text.split(",")[1] if text.count(",") else "?")
+    log.error("reply to %s does not fit in %d characters: %s...", verb, _REPLY_LIMIT,
+              text[:100])
+    return er(verb, "13", "stored value out of range; see log")
+
+
 # --- what the processor needs from the daemon -----------------------------------------------
 
 @dataclass
@@ -290,14 +322,23 @@ class CommandProcessor:
         self.backend = backend
 
     async def handle(self, item: bytes | Rejected, peer: str = "?") -> str:
+        """The reply to one line: always ASCII and at most 79 characters."""
+        reply = await self._handle(item, peer)
+        return safe_reply(reply, _looks_like_pose(item))
+
+    async def _handle(self, item: bytes | Rejected, peer: str) -> str:
         if isinstance(item, Rejected):
             log.warning("client %s: rejected input (%s): %s", peer, item.reason,
                         quote(item.data, item.length))
+            if _looks_like_pose(item):
+                return pose_tuple(None, 11)
             return er("?", "11", item.reason)
         try:
             request = parse_request(item)
         except CommandError as err:
             log.warning("client %s: rejected %s: %s", peer, quote(item), err.text)
+            if _looks_like_pose(item):
+                return pose_tuple(None, int(err.code))
             return er("?", err.code, err.text)
         verb = request.verb
         handler = getattr(self, f"_do_{verb.lower()}", None) if verb in VERBS else None
@@ -424,43 +465,62 @@ def peer_allowed(host: str, networks: Iterable) -> bool:
 class CommandServer:
     """The asyncio TCP listener: several clients, one request at a time per client.
 
+    Bounded by construction: at most ``max_clients`` connections (``max_clients_per_address``
+    from one address), each with at most ``write_buffer_bytes`` of unread replies; a client
+    that is dropped or evicted is closed at once (its unread replies discarded), and the
+    listener keeps accepting when the process runs out of file descriptors.
+
     :param networks: client networks allowed to connect (others are closed at once, logged)
     :param terminator: bytes appended to every reply
     """
 
     #: a client that does not read its replies for this long is dropped
     write_timeout_s = 60.0
+    #: unread replies buffered per client before the server waits for it to read
+    write_buffer_bytes = 64 * 1024
     read_size = 4096
 
     def __init__(self, processor: CommandProcessor, *, bind: str, port: int,
-                 networks: Iterable, terminator: bytes = b"\r\n", max_clients: int = 16):
+                 networks: Iterable, terminator: bytes = b"\r\n", max_clients: int = 16,
+                 max_clients_per_address: int | None = None):
         self.processor = processor
         self.bind = bind
         self.port = port
         self.networks = tuple(networks)
         self.terminator = terminator
         self.max_clients = max_clients
-        self._server: asyncio.base_events.Server | None = None
+        self.max_clients_per_address = max_clients_per_address or max_clients
+        self._sock: socket.socket | None = None
+        self._accepting: asyncio.Task | None = None
+        self._spare_fd: int | None = None
+        self._last_fd_warning = 0.0
         self._clients: dict[asyncio.Task, _ClientInfo] = {}
 
     @property
     def listening(self) -> bool:
-        return self._server is not None and self._server.is_serving()
+        return self._accepting is not None and not self._accepting.done()
 
     @property
     def address(self) -> tuple[str, int]:
         """The bound (address, port); the real port when 0 was asked for."""
-        assert self._server is not None
-        return self._server.sockets[0].getsockname()[:2]
+        assert self._sock is not None
+        return self._sock.getsockname()[:2]
 
     async def start(self) -> None:
-        self._server = await asyncio.start_server(self._client, self.bind, self.port,
-                                                  reuse_address=True)
+        self._sock = listening_socket(self.bind, self.port)
+        self._spare_fd = _open_spare()
+        self._accepting = asyncio.create_task(self._accept_loop(), name="accept")
 
     def stop_listening(self) -> None:
         """Accept no new clients; the connected ones stay."""
-        if self._server is not None:
-            self._server.close()
+        if self._accepting is not None:
+            self._accepting.cancel()
+        if self._sock is not None and self._sock.fileno() >= 0:
+            asyncio.get_running_loop().remove_reader(self._sock.fileno())
+            self._sock.close()
+        if self._spare_fd is not None:
+            os.close(self._spare_fd)
+            self._spare_fd = None
 
     async def close(self) -> None:
         """Stop accepting and drop every client."""
@@ -469,53 +529,114 @@ class CommandServer:
             task.cancel()
         if self._clients:
             await asyncio.gather(*self._clients, return_exceptions=True)
-        if self._server is not None:
-            await self._server.wait_closed()
+        if self._accepting is not None:
+            await asyncio.gather(self._accepting, return_exceptions=True)
 
-    def reconfigure(self, *, networks: Iterable, terminator: bytes, max_clients: int) -> None:
+    def reconfigure(self, *, networks: Iterable, terminator: bytes, max_clients: int,
+                    max_clients_per_address: int | None = None) -> None:
         """Apply reloadable settings; they count from the next request or connection."""
         self.networks = tuple(networks)
         self.terminator = terminator
         self.max_clients = max_clients
+        self.max_clients_per_address = max_clients_per_address or max_clients
 
     @property
     def client_count(self) -> int:
         return len(self._clients)
 
-    def _make_room(self, newcomer: str) -> bool:
-        """At the client limit, drop the client that has been idle longest (a PLC that
-        reconnects must not be locked out by its own dead connection); never one whose request
-        is being answered (e.g. waiting in CALW)."""
-        idle = [(info.last_active, task, info) for task, info in self._clients.items()
-                if not info.busy]
-        if not idle:
+    # accepting -------------------------------------------------------------------------------
+    async def _accept_loop(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            try:
+                conn, peername = await loop.sock_accept(self._sock)
+            except OSError as err:
+                if err.errno not in _OUT_OF_RESOURCES:
+                    raise
+                self._shed_connection(err)
+                await asyncio.sleep(0.05)
+                continue
+            self._admit(conn, peername)
+
+    def _shed_connection(self, err: OSError) -> None:
+        """No descriptor left for a new connection: free the spare one, accept the waiting
+        connection and close it at once (the client sees a reset, not a hang), and say so
+        at most every 10 s."""
+        now = time.monotonic()
+        if now - self._last_fd_warning > 10.0:
+            self._last_fd_warning = now
+            log.error("out of file descriptors (%s, %d clients): refusing new connections",
+                      err.strerror or err, len(self._clients))
+        if self._spare_fd is not None:
+            os.close(self._spare_fd)
+            self._spare_fd = None
+        try:
+            conn, _ = self._sock.accept()
+            conn.close()
+        except OSError:
+            pass
+        self._spare_fd = _open_spare()
+
+    def _admit(self, conn: socket.socket, peername) -> None:
+        peer = f"{peername[0]}:{peername[1]}"
+        host = str(peername[0])
+        if not peer_allowed(host, self.networks):
+            log.warning("refused client %s: not in the allowed networks", peer)
+            conn.close()
+            return
+        same = [t for t, i in self._clients.items() if i.host == host]
+        if len(same) >= self.max_clients_per_address and not self._make_room(peer, same):
+            log.warning("refused client %s: %d clients from that address, all busy", peer,
+                        len(same))
+            conn.close()
+            return
+        if len(self._clients) >= self.max_clients and not self._make_room(peer, self._clients):
+            log.warning("refused client %s: %d clients, all busy", peer, len(self._clients))
+            conn.close()
+            return
+        conn.setblocking(False)
+        info = _ClientInfo(peer, host)
+        task = asyncio.create_task(self._client(conn, info), name=f"client {peer}")
+        self._clients[task] = info
+
+    def _make_room(self, newcomer: str, among: Iterable[asyncio.Task]) -> bool:
+        """At a limit, close one client (never one whose request is being answered, e.g.
+        waiting in CALW): first one that does not read its replies, then one stalled in the
+        middle of a line, then one that never sent a request, and only then the one idle
+        longest (a PLC that reconnects must not be locked out by its own dead connection).
+        So a few hostile or broken clients cannot disconnect the controller."""
+        ranked = [(info.eviction_rank(), info.last_active, task, info)
+                  for task in among if (info := self._clients.get(task)) and not info.busy]
+        if not ranked:
             return False
-        _, task, info = min(idle, key=lambda item: item[0])
-        log.warning("client limit %d reached: dropping %s (idle %.0f s) for %s",
-                    self.max_clients, info.peer, time.monotonic() - info.last_active, newcomer)
+        _, _, task, info = min(ranked, key=lambda item: item[:2])
+        log.warning("client limit reached: dropping %s (%s, idle %.0f s) for %s", info.peer,
+                    info.describe(), time.monotonic() - info.last_active, newcomer)
         del self._clients[task]
+        info.evicted = True
+        if info.writer is not None:
+            info.writer.transport.abort()
         task.cancel()
         return True
 
-    async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        peername = writer.get_extra_info("peername") or ("?", 0)
-        peer = f"{peername[0]}:{peername[1]}"
-        if not peer_allowed(str(peername[0]), self.networks):
-            log.warning("refused client %s: not in the allowed networks", peer)
-            writer.close()
+    # one client ------------------------------------------------------------------------------
+    async def _client(self, conn: socket.socket, info: _ClientInfo) -> None:
+        peer = info.peer
+        try:
+            reader, writer = await asyncio.open_connection(sock=conn, limit=self.read_size)
+        except OSError as err:
+            log.info("client %s: connection lost at once (%s)", peer, err)
+            conn.close()
+            self._clients.pop(asyncio.current_task(), None)
             return
-        if len(self._clients) >= self.max_clients and not self._make_room(peer):
-            log.warning("refused client %s: %d clients, all busy", peer, len(self._clients))
-            writer.close()
-            return
-        task = asyncio.current_task()
-        info = _ClientInfo(peer)
-        self._clients[task] = info
-        sock = writer.get_extra_info("socket")
-        if sock is not None:
-            _set_keepalive(sock)
+        info.writer = writer
+        writer.transport.set_write_buffer_limits(high=self.write_buffer_bytes)
+        _set_keepalive(conn)
+        # no kernel autotuning up to megabytes of replies a client does not read
+        conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.write_buffer_bytes // 2)
         log.info("client %s connected", peer)
         splitter = LineSplitter()
+        clean = True
         try:
             while True:
                 data = await reader.read(self.read_size)
@@ -524,27 +645,87 @@ class CommandServer:
                 info.last_active = time.monotonic()
                 for item in splitter.feed(data):
                     info.busy = True
+                    info.requests += 1
                     reply = await self.processor.handle(item, peer)
                     info.busy = False
-                    writer.write(reply.encode("ascii") + self.terminator)
-                    await asyncio.wait_for(writer.drain(), self.write_timeout_s)
+                    writer.write(reply.encode("ascii", "replace") + self.terminator)
+                    if writer.transport.get_write_buffer_size() > 0:
+                        info.blocked_since = time.monotonic()
+                        await asyncio.wait_for(writer.drain(), self.write_timeout_s)
+                        info.blocked_since = 0.0
+                info.partial = splitter.pending
         except asyncio.TimeoutError:
             log.warning("client %s: dropped, it stopped reading replies", peer)
+            clean = False
         except (ConnectionError, OSError) as err:
             log.info("client %s: connection lost (%s)", peer, err)
+            clean = False
         except asyncio.CancelledError:
-            pass
+            clean = False
         finally:
-            self._clients.pop(task, None)
-            writer.close()  # flushes what is still buffered, then closes
-            log.info("client %s disconnected", peer)
+            self._clients.pop(asyncio.current_task(), None)
+            if clean:
+                writer.close()  # flushes what is still buffered, then closes
+            else:  # unread replies must not keep the socket (and its descriptor) alive
+                writer.transport.abort()
+            log.info("client %s disconnected%s", peer, " (evicted)" if info.evicted else "")
+
+
+_OUT_OF_RESOURCES = {errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM}
+
+
+def _open_spare() -> int | None:
+    """A descriptor kept in reserve, so a connection can be accepted (and closed) even when
+    the process has no other descriptor left."""
+    try:
+        return os.open(os.devnull, os.O_RDONLY | os.O_CLOEXEC)
+    except OSError:
+        return None
+
+
+def listening_socket(bind: str, port: int, backlog: int = 64) -> socket.socket:
+    """A non-blocking listening socket on ``bind``; ``::`` also accepts IPv4 clients (the
+    kernel's and asyncio's default there is IPv6 only)."""
+    family = socket.AF_INET6 if ":" in bind else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        if family == socket.AF_INET6:
+            dual = ipaddress.ip_address(bind.split("%", 1)[0]).is_unspecified
+            sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 0 if dual else 1)
+        sock.bind((bind, port))
+        sock.listen(backlog)
+        sock.setblocking(False)
+    except BaseException:
+        sock.close()
+        raise
+    return sock
 
 
 @dataclass
 class _ClientInfo:
     peer: str
+    host: str = ""
     last_active: float = field(default_factory=time.monotonic)
     busy: bool = False
+    requests: int = 0
+    partial: bool = False        # the last bytes it sent are not a whole line yet
+    blocked_since: float = 0.0   # waiting for it to read its replies since then
+    evicted: bool = False
+    writer: asyncio.StreamWriter | None = None
+
+    def eviction_rank(self) -> int:
+        if self.blocked_since:
+            return 0
+        if self.partial:
+            return 1
+        if not self.requests:
+            return 2
+        return 3
+
+    def describe(self) -> str:
+        return ("not reading its replies", "stalled mid-line", "no request yet",
+                "idle")[self.eviction_rank()]
 
 
 def _set_keepalive(sock: socket.socket) -> None:
