@@ -436,7 +436,8 @@ class CommandProcessor:
     async def _do_result(self, request: Request) -> str:
         self._arity(request, 1, 1)
         wobj = parse_wobj(request.args[0], self.backend.work_object_ids())
-        stored = self.backend.current_result(wobj)
+        # a file read, however bounded, never on the event loop
+        stored = await asyncio.to_thread(self.backend.current_result, wobj)
         if stored is None:
             raise CommandError("06", f"no result for work object {wobj}")
         return ok("RESULT", wobj, *result_fields(stored.base_T_wobj))
@@ -444,7 +445,8 @@ class CommandProcessor:
     async def _do_pose(self, request: Request) -> str:
         self._arity(request, 1, 1)
         wobj = parse_wobj(request.args[0], self.backend.work_object_ids())
-        stored = self.backend.current_result(wobj)
+        # a file read, however bounded, never on the event loop
+        stored = await asyncio.to_thread(self.backend.current_result, wobj)
         if stored is None:
             raise CommandError("06", f"no result for work object {wobj}")
         return pose_tuple(stored.base_T_wobj)

@@ -27,6 +27,7 @@ import math
 import os
 import re
 import shutil
+import stat
 import struct
 import threading
 import time
@@ -100,22 +101,60 @@ def dump_json(doc: Mapping[str, Any]) -> bytes:
     return (json.dumps(doc, indent=1, sort_keys=False, allow_nan=False) + "\n").encode()
 
 
+#: the largest store file read: results and camera calibrations are kilobytes, an audit
+#: record of a long run a few megabytes
+MAX_FILE_BYTES = {"audit": 64 * 1024 * 1024}
+MAX_SMALL_FILE_BYTES = 4 * 1024 * 1024
+
+
+def read_regular(path: Path, limit: int) -> bytes:
+    """The bytes of a regular file of at most ``limit`` bytes. Opened without blocking and
+    checked before reading, so a FIFO, a device (``/dev/zero``) or a huge file in the state
+    directory is an error at once, never a hang.
+
+    :raises FileNotFoundError: there is no such file
+    :raises StoreError: not a regular file, too large, or unreadable
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC | os.O_NOCTTY)
+    except FileNotFoundError:
+        raise
+    except OSError as err:
+        raise StoreError(f"{path}: cannot read: {err.strerror or err}") from err
+    try:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise StoreError(f"{path}: not a regular file")
+        if info.st_size > limit:
+            raise StoreError(f"{path}: too large ({info.st_size} bytes, at most {limit})")
+        chunks, total = [], 0
+        while True:
+            chunk = os.read(fd, 1 << 20)
+            if not chunk:
+                return b"".join(chunks)
+            total += len(chunk)
+            if total > limit:  # it grew while being read
+                raise StoreError(f"{path}: too large (more than {limit} bytes)")
+            chunks.append(chunk)
+    except OSError as err:
+        raise StoreError(f"{path}: cannot read: {err.strerror or err}") from err
+    finally:
+        os.close(fd)
+
+
 def read_json(path: Path, kind: str) -> dict[str, Any]:
     """A store file of ``kind``.
 
     :raises FileNotFoundError: there is no such file
     :raises StoreError: it is unreadable, not JSON, foreign, another kind or from a newer wocfd
     """
-    try:
-        raw = Path(path).read_bytes()
-    except FileNotFoundError:
-        raise
-    except OSError as err:
-        raise StoreError(f"{path}: cannot read: {err.strerror or err}") from err
+    raw = read_regular(path, MAX_FILE_BYTES.get(kind, MAX_SMALL_FILE_BYTES))
     try:
         doc = json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise StoreError(f"{path}: not a wocfd store file (not valid JSON: {err})") from err
+    except RecursionError as err:
+        raise StoreError(f"{path}: not a wocfd store file (JSON nested too deeply)") from err
     if not isinstance(doc, dict) or "wocfd_store" not in doc:
         raise StoreError(f"{path}: not a wocfd store file (no 'wocfd_store' version key)")
     version = doc["wocfd_store"]
@@ -261,6 +300,10 @@ class Store:
             doc = read_json(path, "result")
         except FileNotFoundError:
             return None
+        return self._checked_result(doc, path, wobj)
+
+    @staticmethod
+    def _checked_result(doc: Mapping[str, Any], path: Path, wobj: int) -> StoredResult:
         result = _stored_result(doc, path)
         if result.work_object != int(wobj):
             raise StoreError(f"{path}: holds work object {result.work_object}, not {wobj}")
@@ -300,15 +343,20 @@ class Store:
             make_dirs(wdir / "history")
             atomic_write(wdir / "history" / f"{_SAFE.sub('_', run_id)}.json", data)
             current = wdir / "current.json"
-            self._aside_if_unreadable(current, "result")
+            self._aside_if_unreadable(current, "result",
+                                      lambda doc: self._checked_result(doc, current, wobj))
             atomic_write(current, data)
         return _stored_result(doc, current)
 
-    def _aside_if_unreadable(self, path: Path, kind: str) -> None:
-        if not path.exists():
+    def _aside_if_unreadable(self, path: Path, kind: str, check=None) -> None:
+        """Keep a file that wocfd cannot use before it is replaced: unreadable, foreign, or
+        with content ``check`` refuses (a non-rotation, NaN, another work object's id)."""
+        if not os.path.lexists(path):
             return
         try:
-            read_json(path, kind)
+            doc = read_json(path, kind)
+            if check is not None:
+                check(doc)
         except StoreError:
             _move_aside(path)
         except FileNotFoundError:
@@ -337,8 +385,13 @@ class Store:
         doc = {"wocfd_store": STORE_VERSION, "kind": "camera_calibration", "run_id": run_id,
                "time_utc": utc_now(), "devices": _jsonable(devices),
                "calibration": calibration.to_dict()}
+        def check(doc):
+            try:
+                CameraCalibration.from_dict(doc["calibration"])
+            except (KeyError, TypeError, ValueError) as err:
+                raise StoreError(f"{path}: not a valid camera calibration") from err
         with self._lock:
-            self._aside_if_unreadable(path, "camera_calibration")
+            self._aside_if_unreadable(path, "camera_calibration", check)
             atomic_write(path, dump_json(doc))
         return path
 
