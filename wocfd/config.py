@@ -48,7 +48,7 @@ class ServerConfig:
     allow: tuple[str, ...] = ("127.0.0.0/8", "::1/128")
     terminator: Literal["CRLF", "CR", "LF"] = "CRLF"
     max_clients: int = 16
-    max_clients_per_address: int = 8
+    max_clients_per_address: int = 12
 
     def __post_init__(self):
         if not 0 <= self.port <= 65535:

@@ -25,7 +25,7 @@ from multiprocessing.connection import Connection
 
 from . import __version__
 from .config import Config, check_config, load_config
-from .errors import CommandError, ConfigError
+from .errors import CommandError, ConfigError, StoreError
 from .server import CODES, CommandProcessor, CommandServer, JobView, Status
 from .store import Store, StoredResult, camera_identity
 
@@ -39,6 +39,8 @@ RESTART_MAX_S = 30.0
 STOP_TIMEOUT_S = 10.0
 #: how long a stop waits for the worker to close the devices and exit
 WORKER_EXIT_S = 5.0
+#: how often an unwritable state directory (disk full, read-only) is tried again
+DISK_RETRY_S = 5.0
 
 
 # --- sd_notify -------------------------------------------------------------------------------
@@ -181,8 +183,19 @@ class Daemon:
         self.cli_log_level = cli_log_level
         #: command-line settings that win over the file, also after a reload
         self.overrides = overrides or (lambda cfg: cfg)
-        self.store = Store(config.state_dir, keep_runs=config.audit.keep_runs,
-                           keep_days=config.audit.keep_days, images=config.audit.images)
+        #: why the state directory cannot be written ("" when it can): the daemon still serves
+        #: what it can (PING, STATUS, RESULT, POSE), reports ``disk`` and retries
+        self.disk_error = ""
+        store_options = dict(keep_runs=config.audit.keep_runs, keep_days=config.audit.keep_days,
+                             images=config.audit.images)
+        try:
+            self.store = Store(config.state_dir, **store_options)
+        except StoreError as err:
+            self.store = Store(config.state_dir, **store_options, probe=False,
+                               housekeeping=False)  # still raises when there is no directory
+            self.disk_error = str(err)
+            log.error("%s; serving stored results, retrying every %.0f s", err, DISK_RETRY_S)
+        self._disk_checked = asyncio.Event()
         self.robot_error = "device worker starting"
         self.camera_error = "device worker starting"
         self.worker: WorkerProcess | None = None
@@ -211,7 +224,8 @@ class Daemon:
 
     def missing(self) -> tuple[str, ...]:
         return tuple(name for name, error in (("robot", self.robot_error),
-                                              ("camera", self.camera_error)) if error)
+                                              ("camera", self.camera_error),
+                                              ("disk", self.disk_error)) if error)
 
     def status(self) -> Status:
         job = self._job
@@ -301,11 +315,51 @@ class Daemon:
         else:
             log.error("%s of work object %d failed (%s %s): %s", job.verb, job.wobj, job.code,
                       CODES.get(job.code, ""), job.message)
+        if job.code == "13":  # the state directory may have filled up: look at it
+            self._disk_checked.set()
         if self._restart_worker and self.worker is not None:
             self.worker.send("shutdown", None)  # the supervisor starts the new one
         self._update_status()
 
+    async def _watch_disk(self) -> None:
+        """Probe the state directory when a write failed (and at start); while it cannot be
+        written, report ``disk`` and probe again every ``DISK_RETRY_S``."""
+        while True:
+            await self._disk_checked.wait()
+            self._disk_checked.clear()
+            problem = await asyncio.to_thread(self.store.write_problem)
+            if problem and not self.disk_error:
+                log.error("state directory %s: %s; retrying every %.0f s",
+                          self.store.root, problem, DISK_RETRY_S)
+            self.disk_error = f"state directory: {problem}" if problem else ""
+            if not problem:
+                try:
+                    await asyncio.to_thread(self.store.housekeeping)
+                except (OSError, StoreError) as err:
+                    log.error("state directory housekeeping: %s", err)
+                    self.disk_error = f"state directory: {err}"
+                if not self.disk_error:
+                    log.info("state directory %s writable", self.store.root)
+            self._update_status()
+            if self.disk_error:
+                await asyncio.sleep(DISK_RETRY_S)
+                self._disk_checked.set()
+
     async def _supervise(self) -> None:
+        """Keep one device worker running, whatever goes wrong in the supervision itself (a
+        silent end of this task would leave STATUS BUSY for ever)."""
+        while not self._stopping:
+            try:
+                await self._supervise_workers()
+            except Exception:
+                log.exception("device worker supervision failed; resuming")
+                job = self._job
+                if job is not None and (self.worker is None or not self.worker.alive):
+                    job.code, job.message = "99", "device worker lost during the run"
+                    self._job_finished(job)
+                await asyncio.sleep(RESTART_FIRST_S)
+
+    async def _supervise_workers(self) -> None:
         """Keep one device worker running; restart a dead one with back-off."""
         delay = RESTART_FIRST_S
         while not self._stopping:
@@ -324,15 +378,20 @@ class Daemon:
             job = self._job
             if job is not None:  # it died under a run: say so, on the port and in the record
                 job.code, job.message = "99", f"device worker exited ({code}) during the run"
-                self.store.mark_interrupted(job.run_id, job.message)
+                try:  # a full disk must not stop the supervision (STATUS BUSY for ever)
+                    self.store.mark_interrupted(job.run_id, job.message)
+                except (OSError, StoreError) as err:
+                    log.error("audit record of run %s: %s", job.run_id, err)
+                    self._disk_checked.set()
                 self._job_finished(job)
             self.robot_error = self.camera_error = "device worker not running"
             self._update_status()
             if code != 0:  # it may have died in the middle of a write
                 try:
                     self.store.housekeeping()
-                except OSError as err:
+                except (OSError, StoreError) as err:
                     log.error("state directory housekeeping: %s", err)
+                    self._disk_checked.set()
             if self._stopping:
                 break
             if self._planned_restart:
@@ -364,9 +423,10 @@ class Daemon:
         if job is not None:
             parts.append(f"{'calibrating' if job.verb == 'CAL' else 'verifying'} work object "
                          f"{job.wobj} ({job.percent}%{', ' + job.step if job.step else ''})")
+        errors = {"robot": self.robot_error, "camera": self.camera_error,
+                  "disk": self.disk_error}
         for name in self.missing():
-            error = self.robot_error if name == "robot" else self.camera_error
-            parts.append(f"{name} not ready: {error}")
+            parts.append(f"{name} not ready: {errors[name]}")
         if not parts:
             last = self._last
             if last is None:
@@ -469,6 +529,9 @@ class Daemon:
             log.info("wocfd %s listening on %s:%d (state in %s)", __version__, host, port,
                      self.config.state_dir)
             tasks.append(asyncio.create_task(self._supervise(), name="worker"))
+            tasks.append(asyncio.create_task(self._watch_disk(), name="disk"))
+            if self.disk_error:
+                self._disk_checked.set()
             interval = watchdog_interval_s()
             if interval:
                 tasks.append(asyncio.create_task(self._watchdog(interval), name="watchdog"))

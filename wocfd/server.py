@@ -586,6 +586,9 @@ class CommandServer:
             log.warning("refused client %s: not in the allowed networks", peer)
             conn.close()
             return
+        if _peer_gone(conn):  # connected and gone again before we got to it
+            conn.close()
+            return
         same = [t for t, i in self._clients.items() if i.host == host]
         if len(same) >= self.max_clients_per_address and not self._make_room(peer, same):
             log.warning("refused client %s: %d clients from that address, all busy", peer,
@@ -597,7 +600,7 @@ class CommandServer:
             conn.close()
             return
         conn.setblocking(False)
-        info = _ClientInfo(peer, host)
+        info = _ClientInfo(peer, host, sock=conn)
         task = asyncio.create_task(self._client(conn, info), name=f"client {peer}")
         self._clients[task] = info
 
@@ -607,8 +610,16 @@ class CommandServer:
         middle of a line, then one that never sent a request, and only then the one idle
         longest (a PLC that reconnects must not be locked out by its own dead connection).
         So a few hostile or broken clients cannot disconnect the controller."""
-        ranked = [(info.eviction_rank(), info.last_active, task, info)
-                  for task in among if (info := self._clients.get(task)) and not info.busy]
+        ranked = []
+        for task in among:
+            info = self._clients.get(task)
+            if info is None:
+                continue
+            if info.sock is not None and _peer_gone(info.sock):
+                info.dead = True  # closed or reset by its peer, not yet noticed: first to go
+            elif info.busy:
+                continue
+            ranked.append((info.eviction_rank(), info.last_active, task, info))
         if not ranked:
             return False
         _, _, task, info = min(ranked, key=lambda item: item[:2])
@@ -715,8 +726,12 @@ class _ClientInfo:
     blocked_since: float = 0.0   # waiting for it to read its replies since then
     evicted: bool = False
     writer: asyncio.StreamWriter | None = None
+    sock: socket.socket | None = None
+    dead: bool = False           # its peer has closed or reset the connection
 
     def eviction_rank(self) -> int:
+        if self.dead:
+            return -1
         if self.blocked_since:
             return 0
         if self.partial:
@@ -727,7 +742,17 @@ class _ClientInfo:
 
     def describe(self) -> str:
         return ("not reading its replies", "stalled mid-line", "no request yet",
-                "idle")[self.eviction_rank()]
+                "idle", "closed by its peer")[self.eviction_rank()]
+
+
+def _peer_gone(sock: socket.socket) -> bool:
+    """Whether the peer has closed (EOF with nothing left to read) or reset the connection."""
+    try:
+        return sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""
+    except (BlockingIOError, InterruptedError):
+        return False
+    except OSError:
+        return True
 
 
 def _set_keepalive(sock: socket.socket) -> None:

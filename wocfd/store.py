@@ -267,7 +267,7 @@ class Store:
     """
 
     def __init__(self, root: str | Path, *, keep_runs: int = 200, keep_days: float = 0.0,
-                 images: bool = True, housekeeping: bool = True):
+                 images: bool = True, housekeeping: bool = True, probe: bool = True):
         self.root = Path(root)
         self.keep_runs = keep_runs
         self.keep_days = keep_days
@@ -277,14 +277,26 @@ class Store:
         try:
             for sub in ("results", "camera", "audit"):
                 make_dirs(self.root / sub)
-            probe = self.root / f".probe-{os.getpid()}"
-            atomic_write(probe, b"")
-            probe.unlink()
         except OSError as err:
             raise StoreError(f"state directory {self.root}: not usable: "
                              f"{err.strerror or err}") from err
+        if probe:
+            problem = self.write_problem()
+            if problem:
+                raise StoreError(f"state directory {self.root}: not usable: {problem}")
         if housekeeping:  # only the process that owns the directory, once at its start
             self.housekeeping()
+
+    def write_problem(self) -> str:
+        """Why nothing can be written to the state directory now ("" when it can): a small
+        file is written, synced and removed, as a result would be."""
+        probe = self.root / f".probe-{os.getpid()}"
+        try:
+            atomic_write(probe, b"wocfd write probe\n" * 16)
+            probe.unlink()
+        except OSError as err:
+            return str(err.strerror or err)
+        return ""
 
     # results ---------------------------------------------------------------------------------
     def _wobj_dir(self, wobj: int) -> Path:

@@ -139,7 +139,7 @@ class DeviceWorker:
         self.conn = conn
         self.store = Store(config.state_dir, keep_runs=config.audit.keep_runs,
                            keep_days=config.audit.keep_days, images=config.audit.images,
-                           housekeeping=False)
+                           housekeeping=False, probe=False)  # the daemon watches the disk
         self.robot = None
         self.camera = None
         self.robot_error = "not connected yet"

@@ -1,0 +1,88 @@
+"""The daemon under a full disk (issue 11, item 9), as a subprocess on a real, tiny, full
+filesystem: a tmpfs mounted in a private mount namespace (needs root and ``unshare``)."""
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from daemonproc import DaemonProcess
+
+needs_mounts = pytest.mark.skipif(
+    os.geteuid() != 0 or shutil.which("unshare") is None,
+    reason="needs root and unshare for a private tmpfs")
+
+#: inside the daemon's mount namespace: a 1 MiB tmpfs on the state directory holding one
+#: stored result, then filled to the last byte
+FULL_DISK = r"""
+set -e
+mount -t tmpfs -o size=1m tmpfs "$STATE"
+"$PY" - <<'EOF'
+import os, numpy as np
+from wocfd.store import Store
+Store(os.environ["STATE"]).save_result(1, "w", np.eye(4), "before", camera_calibration_reused=False,
+                                       details={})
+EOF
+dd if=/dev/zero of="$STATE/filler" bs=4k 2>/dev/null || true
+exec "$@"
+"""
+
+
+class FullDiskDaemon(DaemonProcess):
+    def __init__(self, workdir):
+        state = workdir / "state"
+        state.mkdir()
+        super().__init__(workdir, "--sim", "--state-dir", str(state),
+                         env={"STATE": str(state), "PY": sys.executable})
+        self.state = state
+
+    def start(self, timeout=60.0):
+        real = subprocess.Popen
+
+        def popen(argv, **kw):
+            return real(["unshare", "-m", "sh", "-c", FULL_DISK, "sh", *argv], **kw)
+        subprocess.Popen = popen
+        try:
+            return super().start(timeout)
+        finally:
+            subprocess.Popen = real
+
+    def inside(self, name):
+        """A path of the state directory as the daemon sees it (its own mount namespace)."""
+        return f"/proc/{self.proc.pid}/root{self.state}/{name}"
+
+    def fill(self):
+        subprocess.run(["dd", "if=/dev/zero", f"of={self.inside('filler2')}", "bs=4k"],
+                       stderr=subprocess.DEVNULL, check=False)
+
+
+@needs_mounts
+def test_a_full_state_directory_serves_results_reports_the_disk_and_recovers(tmp_path):
+    daemon = FullDiskDaemon(tmp_path).start()
+    try:
+        assert daemon.ask("PING").startswith("OK,PING")
+        assert daemon.ask("RESULT,1").startswith("OK,RESULT,1,0.000,0.000,0.000")
+        status = daemon.wait_status(lambda r: "NOTREADY" in r and "disk" in r, timeout=30)
+        assert daemon.ask("CAL,1").startswith("ER,CAL,05,"), status
+        os.unlink(daemon.inside("filler"))
+        daemon.wait_status(lambda r: r == "OK,STATUS,IDLE", timeout=40)
+
+        # the worker killed under a run with the disk full again
+        assert daemon.ask("CAL,1") == "OK,CAL,1"
+        daemon.wait_status(lambda r: r.startswith("OK,STATUS,BUSY"), timeout=10)
+        worker = daemon.worker_pid
+        os.kill(worker, signal.SIGSTOP)
+        daemon.fill()
+        os.kill(worker, signal.SIGKILL)
+        reply = daemon.wait_status(lambda r: "BUSY" not in r, timeout=15)
+        assert reply.startswith(("OK,STATUS,ERROR,CAL,1,99", "OK,STATUS,NOTREADY")), reply
+        assert daemon.ask("ABORT") == "OK,ABORT"
+        t0 = time.monotonic()
+    finally:
+        code = daemon.stop(timeout=30)
+    assert code == 0 and time.monotonic() - t0 < 8.0, daemon.log[-3000:]
+    assert "Traceback" not in daemon.log, daemon.log[-3000:]
