@@ -86,3 +86,26 @@ def test_a_full_state_directory_serves_results_reports_the_disk_and_recovers(tmp
         code = daemon.stop(timeout=30)
     assert code == 0 and time.monotonic() - t0 < 8.0, daemon.log[-3000:]
     assert "Traceback" not in daemon.log, daemon.log[-3000:]
+
+
+def test_sighup_with_an_alias_bomb_or_a_fifo_keeps_the_port_answering(tmp_path):
+    from test_daemon import sim_config
+    from test_hardening_config import ALIAS_BOMB
+    path, _ = sim_config(tmp_path)
+    daemon = DaemonProcess(tmp_path, "--config", str(path)).start()
+    try:
+        for make in (lambda: path.write_text(ALIAS_BOMB), lambda: (path.unlink(),
+                                                                  os.mkfifo(path))):
+            make()
+            daemon.signal(signal.SIGHUP)
+            with daemon.client(timeout=3.0) as c:
+                for _ in range(5):
+                    assert c.ask("PING").startswith("OK,PING")
+                    time.sleep(0.1)
+        deadline = time.monotonic() + 10
+        while daemon.log.count("reload rejected") < 2 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert daemon.log.count("reload rejected") == 2, daemon.log[-2000:]
+        assert "alias bomb" in daemon.log and "not a regular file" in daemon.log
+    finally:
+        assert daemon.stop(timeout=20) == 0

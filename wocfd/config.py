@@ -24,10 +24,11 @@ import yaml
 from . import geometry
 from .calibration.model import FRAME_ROLES, CalibrationParams, DesignatedPoint, WorkObjectSpec
 from .clock import Clock
-from .errors import ConfigError, WocfdError
+from .errors import ConfigError, StoreError, WocfdError
 from .plugins import (CAMERA_GROUP, INJECTED_ARGUMENTS, ROBOT_GROUP, Camera, Robot,
                       create_plugin, load_plugin)
 from .safety import SafetyLimits
+from .store import read_regular
 from .typed import coerce, dataclass_from_mapping
 
 DEFAULT_PATH = "/etc/wocfd/wocfd.yaml"
@@ -172,6 +173,11 @@ def load_config(path: str | Path) -> Config:
     return config
 
 
+def read_config(path: str | Path) -> tuple[Config | None, list[ConfigError]]:
+    """The config at ``path`` and every error in it (the config is None when there are)."""
+    return _load(path)
+
+
 def check_config(path: str | Path) -> list[ConfigError]:
     """Every error in the config at ``path`` (empty when it is valid)."""
     return _load(path)[1]
@@ -190,24 +196,105 @@ def parse_config(mapping: Any, source: str) -> Config:
     return config
 
 
+#: limits of a config file, far above any real one (a cell's file: a few KB, depth 6)
+MAX_CONFIG_BYTES = 1024 * 1024
+MAX_CONFIG_DEPTH = 32
+MAX_CONFIG_NODES = 20_000  # values after alias expansion
+_MAX_REASON = 300
+
+
 def _load(path: str | Path) -> tuple[Config | None, list[ConfigError]]:
     source = str(path)
     try:
-        text = Path(path).read_text(encoding="utf-8")
+        raw = read_regular(Path(path), MAX_CONFIG_BYTES)
+        text = raw.decode("utf-8")
     except FileNotFoundError:
         return None, [ConfigError(source, "(file)", "no such file")]
-    except (OSError, UnicodeDecodeError) as err:
+    except StoreError as err:
+        reason = str(err).removeprefix(f"{path}: ")
+        if "too large" in reason:
+            reason += " for a config file"
+        return None, [ConfigError(source, "(file)", reason)]
+    except UnicodeDecodeError as err:
         return None, [ConfigError(source, "(file)", f"cannot read: {err}")]
+    errors: list[ConfigError] = []
     try:
-        mapping = yaml.safe_load(text)
+        mapping = _safe_yaml(text, source, errors)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "(file)"
         return None, [ConfigError(source, where, f"not valid YAML: "
                                   f"{getattr(err, 'problem', None) or err}")]
-    errors: list[ConfigError] = []
+    if errors:
+        return None, errors
     config = _parse(mapping, source, errors)
+    errors = [e if len(e.reason) <= _MAX_REASON else
+              ConfigError(e.file, e.key, e.reason[:_MAX_REASON] + " ...") for e in errors]
     return (None if errors else config), errors
+
+
+def _safe_yaml(text: str, source: str, errors: list[ConfigError]) -> Any:
+    """``yaml.safe_load`` with limits: the events are checked first (no recursion, nothing
+    built), so an alias bomb, deep nesting or a duplicate key is an error, not a blow-up."""
+    depth, nodes = 0, 0
+    stack: list[list] = []  # [anchor, expanded size] of each open collection
+    sizes: dict[str, int] = {}
+    for event in yaml.parse(text, Loader=yaml.SafeLoader):
+        if isinstance(event, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
+            depth += 1
+            if depth > MAX_CONFIG_DEPTH:
+                errors.append(ConfigError(source, "(file)", f"nested more than "
+                                          f"{MAX_CONFIG_DEPTH} levels deep"))
+                return None
+            stack.append([event.anchor, 1])
+            continue
+        if isinstance(event, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
+            depth -= 1
+            anchor, size = stack.pop()
+            if anchor:
+                sizes[anchor] = size
+        elif isinstance(event, yaml.AliasEvent):
+            size = sizes.get(event.anchor, 1)
+        elif isinstance(event, yaml.ScalarEvent):
+            size = 1
+            if event.anchor:
+                sizes[event.anchor] = 1
+        else:
+            continue
+        if stack:
+            stack[-1][1] += size
+        nodes += size
+        if nodes > MAX_CONFIG_NODES:
+            errors.append(ConfigError(source, "(file)", f"aliases expand to more than "
+                                      f"{MAX_CONFIG_NODES} values (an alias bomb?)"))
+            return None
+    loader = yaml.SafeLoader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _duplicate_keys(node, "", source, errors)
+        return loader.construct_document(node)
+    finally:
+        loader.dispose()
+
+
+def _duplicate_keys(node: yaml.Node, path: str, source: str,
+                    errors: list[ConfigError]) -> None:
+    """A key given twice in one mapping (YAML keeps the last one silently)."""
+    if isinstance(node, yaml.MappingNode):
+        seen: set = set()
+        for key_node, value_node in node.value:
+            key = key_node.value if isinstance(key_node, yaml.ScalarNode) else None
+            name = f"{path}.{key}" if path else str(key)
+            if key is not None and key in seen:
+                errors.append(ConfigError(source, name, f"given twice (again on line "
+                                          f"{key_node.start_mark.line + 1}); keep one"))
+            seen.add(key)
+            _duplicate_keys(value_node, name, source, errors)
+    elif isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            _duplicate_keys(item, f"{path}[{i}]", source, errors)
 
 
 def _parse(mapping: Any, source: str, errors: list[ConfigError]) -> Config | None:
@@ -229,7 +316,9 @@ def _parse(mapping: Any, source: str, errors: list[ConfigError]) -> Config | Non
         sections[key] = _dataclass(cls, mapping.get(key), source, key, errors)
     state_dir = _checked(mapping.get("state_dir", DEFAULT_STATE_DIR), str, source, "state_dir",
                          errors)
-    if isinstance(state_dir, str) and not Path(state_dir).is_absolute():
+    if isinstance(state_dir, str) and "\0" in state_dir:
+        errors.append(ConfigError(source, "state_dir", "must not contain a NUL character"))
+    elif isinstance(state_dir, str) and not Path(state_dir).is_absolute():
         errors.append(ConfigError(source, "state_dir", f"must be an absolute path, got "
                                   f"{state_dir!r}"))
     log_level = mapping.get("log_level", "info")
@@ -386,6 +475,8 @@ def _work_object(entry: Any, source: str, key: str,
     if standoff is not None and not standoff > 0.0:
         errors.append(ConfigError(source, f"{key}.standoff_mm", "must be positive"))
     points = _points(entry.get("points"), entry.get("extra_points"), source, key, errors)
+    if len(errors) == n_before:
+        _frame_geometry(points, source, key, errors)
     if len(errors) > n_before:
         return None
     try:
@@ -434,6 +525,31 @@ def _points(raw: Any, extra: Any, source: str, key: str,
         errors.append(ConfigError(source, f"{key}.extra_points.{name}",
                                   "point name used twice"))
     return points
+
+
+#: the frame points must be this far apart (and the xy point this far off the x axis):
+#: closer, the frame's axes are noise (the robot would run a whole calibration for nothing)
+MIN_FRAME_SPAN_MM = 1.0
+
+
+def _frame_geometry(points: list[DesignatedPoint], source: str, key: str,
+                    errors: list[ConfigError]) -> None:
+    by_role = {p.role: p.nominal_mm for p in points if p.role in FRAME_ROLES}
+    if len(by_role) < 3:
+        return
+    origin, x_point, xy_point = (by_role[r] for r in FRAME_ROLES)
+    x_axis = x_point - origin
+    length = float(np.linalg.norm(x_axis))
+    if length < MIN_FRAME_SPAN_MM:
+        errors.append(ConfigError(source, f"{key}.points.{FRAME_ROLES[1]}",
+                                  f"is {length:.3g} mm from the origin; at least "
+                                  f"{MIN_FRAME_SPAN_MM:g} mm needed to define the x axis"))
+        return
+    off_axis = float(np.linalg.norm(np.cross(x_axis, xy_point - origin))) / length
+    if off_axis < MIN_FRAME_SPAN_MM:
+        errors.append(ConfigError(source, f"{key}.points.{FRAME_ROLES[2]}",
+                                  f"is {off_axis:.3g} mm off the x axis; at least "
+                                  f"{MIN_FRAME_SPAN_MM:g} mm needed to define the xy plane"))
 
 
 def _point(role: str, name: str, value: Any, source: str, key: str,

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from multiprocessing.connection import Connection
 
 from . import __version__
-from .config import Config, check_config, load_config
+from .config import Config, read_config
 from .errors import CommandError, ConfigError, StoreError
 from .server import CODES, CommandProcessor, CommandServer, JobView, Status
 from .store import Store, StoredResult, camera_identity
@@ -448,21 +448,43 @@ class Daemon:
             sd_notify(f"STATUS={text}")
 
     # reload ----------------------------------------------------------------------------------
-    def reload(self) -> bool:
-        """Re-read the config file (SIGHUP). A bad file is rejected and the old one stays."""
+    def _on_sighup(self) -> None:
+        """SIGHUP: reload in a task, one at a time (a second SIGHUP during a reload waits)."""
+        self._reloads = getattr(self, "_reloads", 0) + 1
+        if self._reloads == 1:
+            asyncio.get_running_loop().create_task(self._reload_queued(), name="reload")
+
+    async def _reload_queued(self) -> None:
+        try:
+            while self._reloads:
+                await self.reload()
+                self._reloads -= 1
+        finally:
+            self._reloads = 0
+
+    @staticmethod
+    def _read_config(path: str):
+        """``(errors, config)`` of ``path``: parsed in a thread, never on the event loop."""
+        config, errors = read_config(path)
+        return errors, config
+
+    async def reload(self) -> bool:
+        """Re-read the config file (SIGHUP). A bad file is rejected and the old one stays.
+        The file is read and validated off the event loop (with the config limits), so the
+        port and the watchdog keep running whatever the file holds."""
         if self.config_path is None:
             log.warning("SIGHUP: no config file to reload (sim mode)")
             return False
         sd_notify(f"RELOADING=1\nMONOTONIC_USEC={time.clock_gettime_ns(time.CLOCK_MONOTONIC) // 1000}")
         try:
-            errors = check_config(self.config_path)
+            errors, loaded = await asyncio.to_thread(self._read_config, self.config_path)
             if errors:
                 for err in errors:
                     log.error("reload: %s", err)
                 log.error("reload rejected: %d error(s) in %s; the running configuration stays",
                           len(errors), self.config_path)
                 return False
-            new = self.overrides(load_config(self.config_path))
+            new = self.overrides(loaded)
             old = self.config
             kept = []
             if (new.server.bind, new.server.port) != (old.server.bind, old.server.port):
@@ -521,7 +543,7 @@ class Daemon:
                                     max_clients_per_address=cfg.max_clients_per_address)
         for sig, reason in ((signal.SIGTERM, "SIGTERM"), (signal.SIGINT, "SIGINT")):
             loop.add_signal_handler(sig, self.request_stop, reason)
-        loop.add_signal_handler(signal.SIGHUP, self.reload)
+        loop.add_signal_handler(signal.SIGHUP, self._on_sighup)
         tasks = []
         try:
             await self.server.start()
