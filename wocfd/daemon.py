@@ -25,8 +25,8 @@ from multiprocessing.connection import Connection
 
 from . import __version__
 from .config import Config, read_config
-from .errors import CommandError, ConfigError, StoreError
-from .server import CODES, CommandProcessor, CommandServer, JobView, Status
+from .errors import CommandError, ConfigError, ErrorCode, StoreError
+from .server import CommandProcessor, CommandServer, JobView, Status
 from .store import Store, StoredResult, camera_identity
 
 log = logging.getLogger(__name__)
@@ -245,29 +245,33 @@ class Daemon:
 
     def start_job(self, verb: str, wobj: int, *, full: bool) -> Job:
         if self._stopping:
-            raise CommandError("05", "shutting down")
+            raise CommandError(ErrorCode.NOT_READY, "shutting down")
         if self._job is not None:
-            raise CommandError("04", f"busy: {self._job.verb} of work object {self._job.wobj}")
+            raise CommandError(ErrorCode.BUSY,
+                               f"busy: {self._job.verb} of work object {self._job.wobj}")
         missing = self.missing()
         if missing or self.worker is None or not self.worker.alive:
             # the reasons are long (paths, addresses): the log and STATUS= have them
-            raise CommandError("05", f"{'+'.join(missing or ('robot', 'camera'))} not ready")
+            raise CommandError(ErrorCode.NOT_READY,
+                               f"{'+'.join(missing or ('robot', 'camera'))} not ready")
         config = self.config
         stored = None
         if verb == "VERIFY":
             stored = self.store.current(wobj)
             if stored is None:
-                raise CommandError("06", f"no result for work object {wobj} to verify")
+                raise CommandError(ErrorCode.NO_RESULT,
+                                   f"no result for work object {wobj} to verify")
             identity = camera_identity(dict(config.robot), dict(config.camera))
             if self.store.camera_calibration(identity) is None:
-                raise CommandError("06", "no camera calibration cached; run CAL first")
+                raise CommandError(ErrorCode.NO_RESULT,
+                                   "no camera calibration cached; run CAL first")
         job = Job(verb=verb, wobj=wobj, full=full, run_id=self.store.new_run_id(verb, wobj))
         sent = self.worker.send("job", {
             "run_id": job.run_id, "verb": verb, "wobj": wobj, "full": full, "config": config,
             "stored_base_T_wobj": None if stored is None else stored.base_T_wobj,
             "stored_run_id": "" if stored is None else stored.run_id})
         if not sent:
-            raise CommandError("05", "device worker not running")
+            raise CommandError(ErrorCode.NOT_READY, "device worker not running")
         self._job = job
         log.info("%s work object %d started (run %s%s)", verb, wobj, job.run_id,
                  ", full recalibration" if full else "")
@@ -314,8 +318,8 @@ class Daemon:
             log.info("%s work object %d finished", job.verb, job.wobj)
         else:
             log.error("%s of work object %d failed (%s %s): %s", job.verb, job.wobj, job.code,
-                      CODES.get(job.code, ""), job.message)
-        if job.code == "13":  # the state directory may have filled up: look at it
+                      job.code.text, job.message)
+        if job.code == ErrorCode.STORE_UNREADABLE:  # the state directory may be full: look
             self._disk_checked.set()
         if self._restart_worker and self.worker is not None:
             self.worker.send("shutdown", None)  # the supervisor starts the new one
@@ -355,7 +359,8 @@ class Daemon:
                 log.exception("device worker supervision failed; resuming")
                 job = self._job
                 if job is not None and (self.worker is None or not self.worker.alive):
-                    job.code, job.message = "99", "device worker lost during the run"
+                    job.code = ErrorCode.INTERNAL
+                    job.message = "device worker lost during the run"
                     self._job_finished(job)
                 await asyncio.sleep(RESTART_FIRST_S)
 
@@ -377,7 +382,8 @@ class Daemon:
                 code = await worker.exited
             job = self._job
             if job is not None:  # it died under a run: say so, on the port and in the record
-                job.code, job.message = "99", f"device worker exited ({code}) during the run"
+                job.code = ErrorCode.INTERNAL
+                job.message = f"device worker exited ({code}) during the run"
                 try:  # a full disk must not stop the supervision (STATUS BUSY for ever)
                     self.store.mark_interrupted(job.run_id, job.message)
                 except (OSError, StoreError) as err:
