@@ -161,7 +161,9 @@ class SimCellProcess:
         import subprocess
         import time
 
-        self.proc = subprocess.Popen([sys.executable, "-m", "wocfd.sim.cell", *args],
+        from wocfd.children import module_command
+
+        self.proc = subprocess.Popen(module_command("wocfd.sim.cell", *args),
                                      stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True)
         self.lines: list[str] = []

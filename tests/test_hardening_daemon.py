@@ -109,3 +109,46 @@ def test_sighup_with_an_alias_bomb_or_a_fifo_keeps_the_port_answering(tmp_path):
         assert "alias bomb" in daemon.log and "not a regular file" in daemon.log
     finally:
         assert daemon.stop(timeout=20) == 0
+
+
+# --- item 16: children import what the parent imported -------------------------------------
+
+SHADOW = "raise ImportError('the shadowing checkout, not the wocfd this daemon runs')\n"
+
+
+def test_the_worker_imports_the_daemons_wocfd_not_a_checkout_in_the_working_directory(tmp_path):
+    """``wocfd serve`` run in a directory holding another ``wocfd/`` (a checkout next to a
+    plain ``pip install .``): the worker must not import that one."""
+    from cli_helpers import installed_wocfd
+    (tmp_path / "wocfd").mkdir()
+    (tmp_path / "wocfd" / "__init__.py").write_text(SHADOW)
+    log_path = tmp_path / "serve.log"
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen([installed_wocfd(), "serve", "--sim", "--port", "0"],
+                                cwd=tmp_path, stdin=subprocess.DEVNULL, stdout=log,
+                                stderr=log, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 30
+        while "robot connected" not in log_path.read_text() and time.monotonic() < deadline:
+            assert proc.poll() is None, log_path.read_text()
+            time.sleep(0.1)
+        text = log_path.read_text()
+        assert "robot connected" in text and "shadowing checkout" not in text, text[-2000:]
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(20)
+
+
+def test_a_reason_in_the_log_is_never_cut():
+    from wocfd.worker import short
+    reason = "robot plugin 'sim' failed to import: ModuleNotFoundError: " + "x" * 300
+    assert short(RuntimeError(reason + "\nsecond line")) == reason
+
+
+def test_module_command_children_import_the_parents_wocfd_from_any_directory(tmp_path):
+    from wocfd.children import module_command
+    (tmp_path / "wocfd").mkdir()
+    (tmp_path / "wocfd" / "__init__.py").write_text(SHADOW)
+    probe = subprocess.run(module_command("wocfd.children"), cwd=tmp_path, capture_output=True,
+                           text=True, timeout=30)
+    assert probe.returncode == 0, probe.stderr  # the shadowing package raises on import

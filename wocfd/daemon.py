@@ -17,13 +17,13 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import time
 from collections.abc import Collection
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 
 from . import __version__
+from .children import module_command
 from .config import Config, read_config
 from .errors import CommandError, ConfigError, ErrorCode, StoreError
 from .server import CommandProcessor, CommandServer, JobView, Status
@@ -110,7 +110,7 @@ class WorkerProcess:
         ours, theirs = socket.socketpair()
         try:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "wocfd.worker", str(theirs.fileno())],
+                module_command("wocfd.worker", str(theirs.fileno())),
                 pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
         finally:
             theirs.close()

@@ -44,8 +44,9 @@ HEALTH_PERIOD_S = 2.0
 
 
 def short(err: BaseException) -> str:
+    """The first line of an error: a reason is never cut (a cut one misleads)."""
     text = str(err).strip()
-    return (text.splitlines()[0] if text else type(err).__name__)[:120]
+    return text.splitlines()[0] if text else type(err).__name__
 
 
 def close_quietly(device) -> None:

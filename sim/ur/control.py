@@ -7,9 +7,10 @@ import json
 import signal
 import socket
 import subprocess
-import sys
 import time
 from typing import Any
+
+from wocfd.children import module_command
 
 from .controller import CONTROL_PORT
 
@@ -79,8 +80,8 @@ class UrEmulatorProcess:
     def __init__(self, host: str, scene: str | None = None, *, time_scale: float = 1.0,
                  extra_args: tuple[str, ...] = (), start_timeout_s: float = 15.0):
         self.host = host
-        args = [sys.executable, "-m", "wocfd.sim.ur", "--host", host,
-                "--time-scale", str(time_scale), *extra_args]
+        args = module_command("wocfd.sim.ur", "--host", host, "--time-scale", str(time_scale),
+                              *extra_args)
         if scene:
             args += ["--scene", scene]
         self.proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
