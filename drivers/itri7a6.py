@@ -81,7 +81,8 @@ class RasDialect:
     run_status_protective_stop: tuple[int, ...] = (2,)
     run_status_emergency_stop: tuple[int, ...] = (3,)
     run_status_program_stopped: tuple[int, ...] = (4,)
-    unreachable_error_codes: tuple[int, ...] = (3, 4)
+    unreachable_error_codes: tuple[int, ...] = (3,)
+    fault_error_codes: tuple[int, ...] = (7, 8)
 
     def __post_init__(self):
         if not self.terminator or not self.reply_terminator:
@@ -483,11 +484,22 @@ class Itri7a6Robot(Robot):
             except ControllerRefusal as err:
                 if err.error_code in self.dialect.unreachable_error_codes:
                     raise UnreachableError(f"{self.where}: {err}") from err
+                if err.error_code in self.dialect.fault_error_codes:
+                    raise RobotFaultError(f"{self.where}: {err}") from err
+                raise
+            except (DriverTimeoutError, ConnectionLostError):
+                # The MOVL may have reached the controller and its acknowledgement not us:
+                # the robot may be moving. Stop it (on a fresh link) before failing.
+                self._try_stop()
                 raise
         dist_mm, dist_rad = geometry.pose_distance(start, base_T_flange)
         nominal_s = max(dist_mm / line_speed, dist_rad / speed.angular_rad_s)
-        self._await_motion(base_T_flange, self.start_timeout_s + nominal_s *
-                           self.move_timeout_factor + self.move_timeout_margin_s)
+        try:
+            self._await_motion(base_T_flange, self.start_timeout_s + nominal_s *
+                               self.move_timeout_factor + self.move_timeout_margin_s)
+        except (DriverTimeoutError, ConnectionLostError):
+            self._try_stop()   # in doubt whether it still moves: stop it
+            raise
 
     def _await_motion(self, target: np.ndarray, budget_s: float) -> None:
         """Poll the run status until the robot has moved and stopped, or stands at the target."""

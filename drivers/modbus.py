@@ -374,6 +374,7 @@ class ModbusRobot(Robot):
                  done_seq_address: int | None = None, error_code_address: int | None = None,
                  heartbeat_address: int | None = None, heartbeat_mask: int = 0xFFFF,
                  pose_address: int | None = None,
+                 wocfd_heartbeat_address: int | None = None,
                  clock: Clock | None = None, limits: SafetyLimits | None = None,
                  settle_s: float = 0.0):
         super().__init__(clock=clock, limits=limits, settle_s=settle_s)
@@ -397,6 +398,17 @@ class ModbusRobot(Robot):
         self.move_timeout_margin_s = move_timeout_margin_s
         self.auto_reconnect = auto_reconnect
         self.heartbeat = HeartbeatMonitor(heartbeat_timeout_s)
+        if wocfd_heartbeat_address is not None:
+            if not 0 <= wocfd_heartbeat_address <= 0xFFFF:
+                raise ValueError("wocfd_heartbeat_address must be 0..65535")
+            taken = [n for n in ("cmd_code", "target", "speed", "cmd_seq", *STATUS_FIELDS)
+                     if wocfd_heartbeat_address in self.map.span(n)]
+            if taken:
+                raise ValueError(f"wocfd_heartbeat_address {wocfd_heartbeat_address} overlaps "
+                                 f"{taken[0]}")
+        #: a register wocfd counts up while it is alive (docs/modbus.md, "When wocfd goes away")
+        self.wocfd_heartbeat_address = wocfd_heartbeat_address
+        self._beat, self._beat_sent = 0, 0.0
         self._reads = _plan_reads(self.map)
         self._client: ModbusTcpClient | None = None
         self._io_lock = threading.RLock()   # one transaction (or command sequence) at a time
@@ -467,6 +479,7 @@ class ModbusRobot(Robot):
         """Read the status block; ``stamp`` is the clock time the first request went out."""
         regs: dict[int, int] = {}
         with self._io_lock:   # a stop() from another thread reads too; one sample at a time
+            self._send_beat()
             stamp, wall = self.clock.now(), time.monotonic()
             for start, count in self._reads:
                 values = self._read_registers(self.map.status_table, start, count)
@@ -488,6 +501,16 @@ class ModbusRobot(Robot):
                                 base_T_flange=pose)
 
     # motion
+    def _send_beat(self) -> None:
+        """Count wocfd's own heartbeat register up, at most every 0.1 s: with every status
+        read (polls during a command, ``state()`` while idle)."""
+        if self.wocfd_heartbeat_address is None or time.monotonic() - self._beat_sent < 0.1:
+            return
+        self._beat = self._beat % 0xFFFF + 1
+        self._call(f"write wocfd heartbeat at {self.wocfd_heartbeat_address}", "write_register",
+                   self.wocfd_heartbeat_address, self._beat)
+        self._beat_sent = time.monotonic()
+
     def _move_linear(self, base_T_flange: np.ndarray, speed: MotionSpeed) -> None:
         try:
             payload = {"target": self.map.pose_registers(base_T_flange),
@@ -500,7 +523,12 @@ class ModbusRobot(Robot):
         seq = self._send_command(Command.MOVE_LINEAR, payload)
         budget = (self.ack_timeout_s + nominal_s * self.move_timeout_factor
                   + self.move_timeout_margin_s)
-        self._await_done(seq, "move", budget, stop_on_timeout=True)
+        try:
+            self._await_done(seq, "move", budget, stop_on_timeout=True)
+        except (ConnectionLostError, DriverTimeoutError) as err:
+            if not getattr(err, "stop_sent", False):
+                self._try_stop()   # in doubt whether the move runs or stays armed: STOP
+            raise
 
     def _stop(self) -> None:
         # Best effort, like every driver: a stop that cannot reach the controller is logged
@@ -568,15 +596,19 @@ class ModbusRobot(Robot):
                                       + (f" ({detail})" if detail else ""))
             now = time.monotonic()
             if not acked and now > ack_deadline:
-                raise DriverTimeoutError(
+                if stop_on_timeout:   # disarm: a program that starts late must not run it
+                    self._try_stop()
+                raise _stopped(DriverTimeoutError(
                     f"{self.where}: {what} (seq {seq}) not acknowledged within "
                     f"{self.ack_timeout_s:.2f} s (ACK_SEQ is {st.ack_seq}); is the controller "
-                    "program watching CMD_SEQ?")
+                    "program watching CMD_SEQ?" + ("; STOP sent" if stop_on_timeout else "")),
+                    stop_on_timeout)
             if now > deadline:
                 if stop_on_timeout:
                     self._try_stop()
-                raise DriverTimeoutError(f"{self.where}: {what} (seq {seq}) not done within "
-                                         f"{budget_s:.2f} s; motion stopped")
+                raise _stopped(DriverTimeoutError(f"{self.where}: {what} (seq {seq}) not done "
+                                                  f"within {budget_s:.2f} s; motion stopped"),
+                               stop_on_timeout)
             time.sleep(self.poll_interval_s)
 
     def _raise_for_result(self, st: ControllerStatus, what: str, seq: int) -> None:
@@ -647,6 +679,12 @@ class ModbusRobot(Robot):
         self._lost = True
         self._seq_known = False
         self.heartbeat.reset()
+
+
+def _stopped(err: Exception, stop_sent: bool) -> Exception:
+    """``err``, marked as already followed by a STOP (so the caller does not send another)."""
+    err.stop_sent = stop_sent
+    return err
 
 
 def _exception_text(rr) -> str:

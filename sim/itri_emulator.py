@@ -81,6 +81,8 @@ class EmulatorFaults:
     """Switches a test flips from its own thread."""
 
     unresponsive: bool = False   # read requests, answer nothing (a cable pulled)
+    #: verbs the controller executes but whose replies are lost (TCP path)
+    silent_verbs: frozenset = frozenset()
 
 
 class _Refusal(Exception):
@@ -421,7 +423,10 @@ class ItriEmulator(_LoopThread):
             if self._stop.is_set():
                 return
             await asyncio.sleep(self.settings.scan_period_s)
-        replies = self.controller.handle(raw.decode("ascii", errors="replace"), peer)
+        text = raw.decode("ascii", errors="replace")
+        replies = self.controller.handle(text, peer)
+        if text.split()[:1] and text.split()[0].upper() in self.faults.silent_verbs:
+            replies = None   # executed, but its acknowledgement never arrives
         end = self.dialect.reply_terminator.encode("ascii")
         try:
             for token in replies or []:

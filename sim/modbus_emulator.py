@@ -129,6 +129,9 @@ class RegisterMap:
     heartbeat_address: int | None = None
     heartbeat_mask: int = 0xFFFF
     pose_address: int | None = None
+    #: the register wocfd counts up while it is alive; a move halts when it stops changing
+    wocfd_heartbeat_address: int | None = None
+    wocfd_heartbeat_timeout_s: float = 1.0
 
     def __post_init__(self):
         if not (self.linear_scale_mm > 0.0 and self.angular_scale > 0.0):
@@ -262,6 +265,7 @@ class EmulatorFaults:
     heartbeat_frozen: bool = False     # the controller program hangs: heartbeat stops
     unresponsive: bool = False         # no replies at all (a cable pulled, no RST)
     exception_code: int | None = None  # answer every request with this Modbus exception
+    ignore_commands: bool = False      # the program does not look at CMD_SEQ (no ACK)
 
 
 class ModbusEmulator:
@@ -321,6 +325,12 @@ class ModbusEmulator:
 
     def __exit__(self, *exc):
         self.close()
+
+    def restart_program(self, last_seq: int = 0) -> None:
+        """The controller program restarts and takes ``last_seq`` as the last sequence number
+        it has run (docs/modbus.md: it must take the current CMD_SEQ; 0 is the mistake a
+        program makes that would run whatever command block is armed)."""
+        self._last_seq = last_seq
 
     def drop_connections(self) -> None:
         """Close every client connection (the listener stays): a controller reboot as the
@@ -412,16 +422,31 @@ class ModbusEmulator:
             self._set_masked("heartbeat", self._beats * lowest, mask)
             self._next_beat = now + self.settings.heartbeat_period_s
         seq = self.image[self.map.address("cmd_seq")]
-        if seq != self._last_seq:
+        if seq != self._last_seq and not self.faults.ignore_commands:
             self._last_seq = seq
             try:
                 command = Command(self.image[self.map.address("cmd_code")])
             except ValueError:
                 command = None
             self._execute(seq, command)
+        self._watch_wocfd(now)
         self._play(now)
         if not frozen:
             self._publish()
+
+    def _watch_wocfd(self, now: float) -> None:
+        """The controller program's half of "when wocfd goes away": a move halts when wocfd's
+        heartbeat register has not changed for ``wocfd_heartbeat_timeout_s``."""
+        address = self.map.wocfd_heartbeat_address
+        if address is None:
+            return
+        value = self.image[address]
+        if value != getattr(self, "_wocfd_beat", None) or self._motion is None:
+            self._wocfd_beat, self._wocfd_beat_seen = value, now
+            return
+        if now - self._wocfd_beat_seen > self.map.wocfd_heartbeat_timeout_s:
+            log.warning("Modbus emulator: wocfd's heartbeat stopped: halting the move")
+            self._halt(ErrorCode.STOPPED)
 
     def _fault_code(self) -> ErrorCode | None:
         if self._world_flag("emergency_stop"):
