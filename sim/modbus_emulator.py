@@ -129,9 +129,6 @@ class RegisterMap:
     heartbeat_address: int | None = None
     heartbeat_mask: int = 0xFFFF
     pose_address: int | None = None
-    #: the register wocfd counts up while it is alive; a move halts when it stops changing
-    wocfd_heartbeat_address: int | None = None
-    wocfd_heartbeat_timeout_s: float = 1.0
 
     def __post_init__(self):
         if not (self.linear_scale_mm > 0.0 and self.angular_scale > 0.0):
@@ -251,10 +248,14 @@ class EmulatorSettings:
     time_scale: float = 1.0
     heartbeat_period_s: float = 0.05
     scan_period_s: float = 0.005
+    #: the register wocfd counts up while it is alive (docs/modbus.md, "When wocfd goes
+    #: away"); a running move halts when it has not changed for ``wocfd_heartbeat_timeout_s``
+    wocfd_heartbeat_address: int | None = None
+    wocfd_heartbeat_timeout_s: float = 1.0
 
     def __post_init__(self):
         for f in fields(self):
-            if not getattr(self, f.name) > 0.0:
+            if f.name != "wocfd_heartbeat_address" and not getattr(self, f.name) > 0.0:
                 raise ValueError(f"{f.name} must be positive")
 
 
@@ -437,14 +438,14 @@ class ModbusEmulator:
     def _watch_wocfd(self, now: float) -> None:
         """The controller program's half of "when wocfd goes away": a move halts when wocfd's
         heartbeat register has not changed for ``wocfd_heartbeat_timeout_s``."""
-        address = self.map.wocfd_heartbeat_address
+        address = self.settings.wocfd_heartbeat_address
         if address is None:
             return
         value = self.image[address]
         if value != getattr(self, "_wocfd_beat", None) or self._motion is None:
             self._wocfd_beat, self._wocfd_beat_seen = value, now
             return
-        if now - self._wocfd_beat_seen > self.map.wocfd_heartbeat_timeout_s:
+        if now - self._wocfd_beat_seen > self.settings.wocfd_heartbeat_timeout_s:
             log.warning("Modbus emulator: wocfd's heartbeat stopped: halting the move")
             self._halt(ErrorCode.STOPPED)
 
