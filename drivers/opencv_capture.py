@@ -294,6 +294,19 @@ class CaptureCamera(Camera):
             raise CameraTimeoutError(
                 f"no fresh frame from {self.describe()} within {timeout_s:.1f} s ({detail})")
 
+    #: a live source silent for this long counts as stalled (its frames come every ~0.1 s)
+    stall_s = 2.0
+
+    def problem(self) -> str:
+        with self._cond:
+            lost, last = self._lost, self._last_frame_mono
+        if lost is not None:
+            return f"{self.describe()} is disconnected: {lost}"
+        if last is not None and time.monotonic() - last > self.stall_s:
+            return (f"{self.describe()}: no frame for {time.monotonic() - last:.0f} s: the "
+                    "camera has stalled")
+        return ""
+
     @staticmethod
     def _finish(request: _Request) -> Frame:
         if request.error is not None:

@@ -152,3 +152,25 @@ def test_module_command_children_import_the_parents_wocfd_from_any_directory(tmp
     probe = subprocess.run(module_command("wocfd.children"), cwd=tmp_path, capture_output=True,
                            text=True, timeout=30)
     assert probe.returncode == 0, probe.stderr  # the shadowing package raises on import
+
+
+# --- item 2: a frozen camera stream shows as NOTREADY,camera -------------------------------
+
+def test_a_frozen_camera_stream_is_notready_camera_and_recovers(tmp_path):
+    import numpy as np
+    from test_daemon import sim_config
+    from wocfd.sim.stream import start_stream
+    image = np.full((480, 640), 200, np.uint8)
+    stream = start_stream(lambda: image, fps=20.0)
+    path, _ = sim_config(tmp_path, camera={"driver": "stream", "url": stream.url,
+                                           "read_timeout_s": 1.0, "open_timeout_s": 1.0})
+    daemon = DaemonProcess(tmp_path, "--config", str(path)).start()
+    try:
+        daemon.wait_status(lambda r: r == "OK,STATUS,IDLE", timeout=30)
+        stream.freeze()
+        daemon.wait_status(lambda r: r == "OK,STATUS,NOTREADY,camera", timeout=15)
+        stream.resume()
+        daemon.wait_status(lambda r: r == "OK,STATUS,IDLE", timeout=30)
+    finally:
+        stream.close()
+        assert daemon.stop(timeout=20) == 0

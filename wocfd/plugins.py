@@ -228,6 +228,12 @@ class Camera(ABC):
     def __exit__(self, *exc):
         self.close()
 
+    def problem(self) -> str:
+        """Why the open camera cannot deliver frames now ("" when it can): checked while
+        idle, so a stalled or lost source shows before a run fails on it. Cheap, no I/O; a
+        plugin that cannot tell returns ""."""
+        return ""
+
     def grab(self, not_before: float | None = None, timeout_s: float | None = None) -> Frame:
         """A grey frame whose exposure started at or after ``not_before`` (default: now).
 

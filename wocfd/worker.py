@@ -249,7 +249,8 @@ class DeviceWorker:
         return not self.needs_connect()
 
     def health_check(self) -> None:
-        """Notice a lost robot or a robot fault while idle."""
+        """Notice a lost robot, a robot fault or a camera that delivers no frames while idle."""
+        self.camera_check()
         robot = self.robot
         if robot is None or not robot.connected:
             return
@@ -265,6 +266,18 @@ class DeviceWorker:
         if text != self.robot_error:
             (log.warning if text else log.info)("robot %s", text or "fault cleared")
             self.robot_error = text
+
+    def camera_check(self) -> None:
+        camera = self.camera
+        if camera is None or not camera.is_open:
+            return
+        try:
+            text = camera.problem()
+        except Exception as err:  # a plugin bug: say so, do not stop the worker
+            text = f"camera health check failed: {short(err)}"
+        if text != self.camera_error:
+            (log.warning if text else log.info)("camera %s", text or "delivers frames again")
+            self.camera_error = text
 
     def close_devices(self) -> None:
         for device in (self.robot, self.camera):
