@@ -114,3 +114,5 @@ def test_the_example_config_calibrates_through_the_sim_cell(tmp_path):
     result = json.loads(proc.stdout)
     truth = [497.105, 65.8, 88.004]          # the scene's hidden base_T_wobj
     assert np.allclose(result["pose"]["xyz"], truth, atol=0.2)
+    # at --time-scale 10 the robot's own time is not what this PC's clock saw: say which
+    assert result["stats"]["robot_time_clock"] == "wall"

@@ -9,7 +9,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import signal
 import sys
+import threading
 from typing import Any
 
 import numpy as np
@@ -73,14 +75,17 @@ def run(args: argparse.Namespace) -> int:
     robot.connect()
     camera.open()
     try:
-        result = calibrate(robot, camera, wobj, params, observer=observer)
+        result, interrupted = _calibrate_stoppable(robot, camera, wobj, params, observer)
     except CalibrationError as err:
         print(f"wocfd calibrate: failed in {err}", file=sys.stderr)
         return 1
     finally:
         camera.close()
         robot.close()
+    if interrupted:
+        return interrupted
     out = result_to_json(result)
+    out["stats"]["robot_time_clock"] = "simulated" if args.sim else "wall"
     if scene is not None:
         pos, ang = geometry.frame_error(result.base_T_wobj, scene.work_object.base_T_wobj)
         out["truth_error"] = {"position_mm": round(pos, 6), "orientation_deg": round(math.degrees(ang), 6)}
@@ -88,8 +93,58 @@ def run(args: argparse.Namespace) -> int:
         json.dump(out, sys.stdout, indent=2)
         sys.stdout.write("\n")
     else:
-        print(summary(result, out.get("truth_error")))
+        print(summary(result, out.get("truth_error"), out["stats"]["robot_time_clock"]))
     return 0
+
+
+def _calibrate_stoppable(robot, camera, wobj, params, observer):
+    """``(result, 0)``, or ``(None, exit code)`` after SIGINT/SIGTERM: the robot is stopped
+    first, as ``wocfd serve`` does. The run goes on in a thread, so the signal is handled at
+    once even while a driver blocks inside a move (a blocking vendor call would otherwise hold
+    off Python's signal handler until the move has ended)."""
+    abort = threading.Event()
+    got: dict[str, Any] = {}
+
+    def work():
+        try:
+            got["result"] = calibrate(robot, camera, wobj, params, observer=observer,
+                                      abort=abort)
+        except BaseException as err:  # noqa: BLE001 - handed to the main thread
+            got["error"] = err
+
+    signals = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}
+    caught: list[int] = []
+
+    def on_signal(signum, _frame):
+        if caught:
+            return
+        caught.append(signum)
+        abort.set()
+        try:  # at once, also in the middle of a move; the engine stops it again when it sees abort
+            robot.stop()
+            got["stop"] = "robot stopped"
+        except Exception as err:  # noqa: BLE001 - reported below
+            got["stop"] = f"the robot may still be moving: stop failed: {err}"
+
+    previous = {s: signal.signal(s, on_signal) for s in signals}
+    thread = threading.Thread(target=work, name="calibrate", daemon=True)
+    try:
+        thread.start()
+        while thread.is_alive():
+            thread.join(0.1)
+            if caught:  # let the run see the abort (it stops the robot again) before closing
+                thread.join(10.0)
+                break
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    if caught:
+        print(f"wocfd calibrate: interrupted ({signals[caught[0]]}): {got.get('stop')}",
+              file=sys.stderr)
+        return None, 128 + caught[0]
+    if "error" in got:
+        raise got["error"]
+    return got["result"], 0
 
 
 def _replace(params: CalibrationParams, **changes) -> CalibrationParams:
@@ -107,6 +162,9 @@ def _sim_cell(args):
     create_world(name, scene)
     robot = SimRobot(world=name)
     camera = SimCamera(world=name)
+    if args.work_object != 1:
+        raise ConfigError(str(scene.source), "--work-object",
+                          f"the scene has one work object, 1; got {args.work_object}")
     return robot, camera, scene.work_object_spec(id=1), CalibrationParams(), scene
 
 
@@ -129,7 +187,9 @@ def result_to_json(result: CalibrationResult) -> dict[str, Any]:
     return d
 
 
-def summary(result: CalibrationResult, truth: dict | None) -> str:
+def summary(result: CalibrationResult, truth: dict | None, clock: str = "simulated") -> str:
+    """The result for people; ``clock`` says what the robot time was measured with (a cell
+    emulated at another time scale moves faster or slower than this PC's wall clock)."""
     xyz, rpy = geometry.pose_to_xyz_rpy_deg(result.base_T_wobj)
     s = result.stats
     lines = [
@@ -140,7 +200,7 @@ def summary(result: CalibrationResult, truth: dict | None) -> str:
         (f"  residual     {result.residual_mm:.3f} mm rms over {len(result.points_mm)} points"
          if len(result.points_mm) > 3 else "  residual     none: three points define the frame"),
         f"  {s.moves} moves, {s.images} images, {s.servo_iterations} servo iterations, "
-        f"robot {s.robot_time_s:.1f} s, compute {s.compute_time_s:.2f} s",
+        f"robot {s.robot_time_s:.1f} s ({clock} clock), compute {s.compute_time_s:.2f} s",
     ]
     if truth:
         lines.append(f"  truth error  {truth['position_mm']:.4f} mm, {truth['orientation_deg']:.4f} deg")
