@@ -119,7 +119,7 @@ def test_a_broken_camera_calibration_is_a_clear_error(tmp_path):
         store.camera_calibration("x")
 
 
-def test_png_encoder_decodes_with_opencv():
+def test_png_encoder_round_trips_grey_and_colour():
     rng = np.random.default_rng(3)
     grey = rng.integers(0, 256, (37, 53), dtype=np.uint8)
     bgr = rng.integers(0, 256, (20, 30, 3), dtype=np.uint8)
@@ -137,7 +137,9 @@ def test_audit_record(tmp_path):
     assert store.read_audit(run)["outcome"] == "RUNNING"
     audit.transition("IDLE", "CAMERA_ORIENTATION", "start")
     audit.move(np.eye(4), np.eye(4), 0.5)
-    audit.image(np.full((10, 12), 200, np.uint8), 1.25, "orientation x", {"px": (1.0, 2.0)})
+    raw = np.random.default_rng(4).integers(0, 256, (10, 12), dtype=np.uint8)
+    audit.image(np.full((10, 12, 3), 200, np.uint8), 1.25, "orientation x", {"px": (1.0, 2.0)},
+                raw=raw)
     audit.progress(0.5, "half")
     audit.finish("DONE", timings={"robot_time_s": 3.0}, result={"base_T_wobj": np.eye(4)})
     doc = store.read_audit(run)
@@ -147,7 +149,9 @@ def test_audit_record(tmp_path):
     image = doc["images"][0]
     assert image["detection"] == {"px": [1.0, 2.0]}
     png = cv2.imread(str(tmp_path / "audit" / run / image["file"]), cv2.IMREAD_UNCHANGED)
-    assert png.shape == (10, 12)
+    assert png.shape == (10, 12, 3)
+    kept = cv2.imread(str(tmp_path / "audit" / run / image["raw_file"]), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(kept, raw)   # the raw image is kept bit for bit
     assert doc["timings"]["robot_time_s"] == 3.0 and doc["timings"]["wall_s"] >= 0.0
 
 

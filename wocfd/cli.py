@@ -20,6 +20,7 @@ SUBCOMMAND_MODULES = [
     "wocfd.calibration.bench",
     "wocfd.cameras_command",
     "wocfd.snapshot_command",
+    "wocfd.replay_command",
     "wocfd.sim.cell",
     "wocfd.daemon_command",
 ]

@@ -24,9 +24,6 @@ import numpy as np
 from .errors import ConfigError, VisionError
 from .plugins import CAMERA_GROUP, Camera, create_plugin
 
-#: colour of the source line in the annotated image (BGR)
-TEXT_COLOUR = (0, 255, 255)
-
 _URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
 
 
@@ -135,15 +132,10 @@ def annotate(image: np.ndarray, detection: Any | None, source: str) -> np.ndarra
     """A BGR copy of the grey ``image`` with the image centre (blue cross), the detected cusp
     (legs green, vertex ring red; drawn by :func:`wocfd.vision.draw_detection`), its numbers
     and the source's name in the top-left corner."""
-    import cv2
-
     from . import vision
 
-    canvas = vision.draw_detection(image, detection, target_px=image_centre(image))
-    for colour, thickness in (((0, 0, 0), 3), (TEXT_COLOUR, 1)):
-        cv2.putText(canvas, source, (8, 42), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour,
-                    thickness, cv2.LINE_AA)
-    return canvas
+    return vision.draw_detection(image, detection, target_px=image_centre(image),
+                                 extra_lines=[source])
 
 
 def write_png(path: str, image: np.ndarray) -> None:

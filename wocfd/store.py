@@ -7,7 +7,8 @@
       results/wobj-<id>/history/<run>.json     every frame ever stored for it, one file per run
       camera/<identity>.json                   the cached camera calibration per robot + camera
       audit/<run>/record.json                  what a run did: transitions, moves, timings
-      audit/<run>/<nnn>-<purpose>.png          every image it took
+      audit/<run>/<nnn>-<purpose>.png          every image it took, annotated
+      audit/<run>/<nnn>-<purpose>.raw.png      the same image as the camera delivered it
 
 Every file is written atomically (temporary file in the same directory, fsync, rename, fsync
 of the directory), so a crash at any moment leaves the previous version readable. Every JSON
@@ -27,10 +28,8 @@ import math
 import os
 import re
 import shutil
-import struct
 import threading
 import time
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -143,27 +142,17 @@ def utc_now() -> str:
 
 # --- PNG -------------------------------------------------------------------------------------
 
-def encode_png(image: np.ndarray, level: int = 3) -> bytes:
-    """A PNG of a grey (H, W) or BGR (H, W, 3) uint8 image; zlib only, no imaging library."""
+def encode_png(image: np.ndarray) -> bytes:
+    """A PNG of a grey (H, W) or BGR (H, W, 3) uint8 image, through OpenCV's encoder."""
+    import cv2
+
     img = np.asarray(image)
     if img.dtype != np.uint8 or img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] != 3):
         raise ValueError(f"cannot encode a {img.dtype} image of shape {img.shape} as PNG")
-    if img.ndim == 3:
-        img = img[:, :, ::-1]  # BGR (OpenCV order) to RGB
-        colour = 2
-    else:
-        colour = 0
-    height, width = img.shape[:2]
-    rows = np.ascontiguousarray(img).reshape(height, -1)
-    raw = np.hstack([np.zeros((height, 1), np.uint8), rows]).tobytes()  # filter 0 per row
-
-    def chunk(tag: bytes, body: bytes) -> bytes:
-        return (struct.pack(">I", len(body)) + tag + body +
-                struct.pack(">I", zlib.crc32(tag + body) & 0xFFFFFFFF))
-
-    header = struct.pack(">IIBBBBB", width, height, 8, colour, 0, 0, 0)
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) +
-            chunk(b"IDAT", zlib.compress(raw, level)) + chunk(b"IEND", b""))
+    ok, data = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:
+        raise ValueError(f"OpenCV could not encode a {img.shape} image as PNG")
+    return data.tobytes()
 
 
 # --- records ---------------------------------------------------------------------------------
@@ -469,16 +458,31 @@ class AuditRecord:
                                       "reached": np.asarray(reached, float).tolist(),
                                       "duration_s": float(duration_s)})
 
-    def image(self, image: np.ndarray, stamp: float, purpose: str, detection: Any) -> None:
+    def image(self, image: np.ndarray, stamp: float, purpose: str, detection: Any,
+              raw: np.ndarray | None = None) -> None:
+        """One image: ``image`` as drawn for people, ``raw`` as taken (what a replay re-reads)."""
         with self._lock:
             self._images += 1
             entry = {"t_s": self._t(), "stamp": float(stamp), "purpose": purpose,
                      "detection": _jsonable(detection)}
             if self.store.images:
-                name = f"{self._images:03d}-{_SAFE.sub('_', purpose)[:40] or 'image'}.png"
-                atomic_write(self.dir / name, encode_png(image))
-                entry["file"] = name
+                stem = f"{self._images:03d}-{_SAFE.sub('_', purpose)[:40] or 'image'}"
+                atomic_write(self.dir / f"{stem}.png", encode_png(image))
+                entry["file"] = f"{stem}.png"
+                if raw is not None:
+                    atomic_write(self.dir / f"{stem}.raw.png", encode_png(raw))
+                    entry["raw_file"] = f"{stem}.raw.png"
             self.doc["images"].append(entry)
+
+    def robot_call(self, call: Mapping[str, Any]) -> None:
+        """One call the calibration made on the robot and its answer (a replay hands it back)."""
+        with self._lock:
+            self.doc.setdefault("robot_calls", []).append({"t_s": self._t(), **_jsonable(call)})
+
+    def note(self, key: str, value: Any) -> None:
+        """Keep ``value`` under ``key`` in the record (written with the next flush)."""
+        with self._lock:
+            self.doc[key] = _jsonable(value)
 
     def progress(self, fraction: float, message: str) -> None:
         with self._lock:

@@ -207,9 +207,11 @@ def _nearest_to_centre(grey: np.ndarray) -> Detection | None:
 
 
 def draw_detection(image: np.ndarray, detection: Detection | None,
-                   target_px: Sequence[float] | None = None) -> np.ndarray:
+                   target_px: Sequence[float] | None = None,
+                   extra_lines: Sequence[str] = ()) -> np.ndarray:
     """A BGR copy of ``image`` with the detected cusp (legs in green, vertex ring in red), the
-    target (default: the image centre) as a blue cross, and a line of text."""
+    target (default: the image centre) as a blue cross, and the numbers (then ``extra_lines``)
+    in a text panel at the top left (:func:`draw_text_panel`)."""
     grey = _as_grey(image)
     height, width = grey.shape
     canvas = cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
@@ -228,7 +230,7 @@ def draw_detection(image: np.ndarray, detection: Detection | None,
     cv2.line(canvas, fixed((tu, tv - arm)), fixed((tu, tv + arm)), (255, 128, 0), 1,
              cv2.LINE_AA, shift)
     if detection is None:
-        text = "no cusp"
+        lines = ["no cusp"]
     else:
         vertex = (detection.u, detection.v)
         for angle, length in zip(detection.legs_rad, detection.legs_px):
@@ -237,13 +239,35 @@ def draw_detection(image: np.ndarray, detection: Detection | None,
         cv2.circle(canvas, fixed(vertex), 6 * scale, (0, 0, 255), 1, cv2.LINE_AA, shift)
         cv2.line(canvas, fixed(vertex), fixed((tu, tv)), (0, 200, 255), 1, cv2.LINE_AA, shift)
         du, dv = detection.u - tu, detection.v - tv
-        text = (f"cusp ({detection.u:.2f}, {detection.v:.2f})  offset ({du:+.2f}, {dv:+.2f}) px"
-                f"  opening {math.degrees(detection.opening_rad):.1f} deg"
-                f"  score {detection.score:.2f}" + ("  truncated" if detection.truncated else ""))
-    cv2.putText(canvas, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(canvas, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 255, 255), 1,
-                cv2.LINE_AA)
+        lines = [f"cusp ({detection.u:.2f}, {detection.v:.2f}) px, offset ({du:+.2f}, "
+                 f"{dv:+.2f}) px",
+                 f"opening {math.degrees(detection.opening_rad):.1f} deg, score "
+                 f"{detection.score:.2f}" + (", truncated" if detection.truncated else "")]
+    draw_text_panel(canvas, [*lines, *extra_lines])
     return canvas
+
+
+def draw_text_panel(canvas: np.ndarray, lines: Sequence[str]) -> None:
+    """Write ``lines`` at the top left of the BGR ``canvas``, in place: light text on a dark
+    panel, one pass per line. (An outline drawn as thick text under thin text does not line up:
+    Hershey glyphs advance further at greater thickness, so the text looked printed twice.)"""
+    if not lines:
+        return
+    height, width = canvas.shape[:2]
+    scale = max(0.4, min(1.0, width / 1600.0))
+    thickness = 1 if scale < 0.7 else 2
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    sizes = [cv2.getTextSize(line, font, scale, thickness) for line in lines]
+    line_h = max(h + base for (_, h), base in sizes) + 6
+    pad = 6
+    panel_w = min(width, max(w for (w, _), _ in sizes) + 2 * pad)
+    panel_h = min(height, line_h * len(lines) + pad)
+    region = canvas[:panel_h, :panel_w]
+    region[:] = (region * 0.25).astype(np.uint8)   # darken: readable on any background
+    for i, ((_, h), _base) in enumerate(sizes):
+        y = pad + i * line_h + h
+        cv2.putText(canvas, lines[i], (pad, y), font, scale, (255, 255, 255), thickness,
+                    cv2.LINE_AA)
 
 
 # --- coarse stage ----------------------------------------------------------------------------

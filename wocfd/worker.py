@@ -7,8 +7,11 @@ they would hold the GIL and delay every STATUS by milliseconds (measured: docs/b
 library costs a restart of this process, not the daemon.
 
 The parent sends (over a socket pair, ``multiprocessing.connection`` framing) ``("job",
-{...})``, ``("abort", reason)``, ``("log_level", level)`` and ``("shutdown", None)``; the worker
-sends ``("devices", {...})``, ``("progress", {...})`` and ``("finished", {...})``. The main
+{...})``, ``("abort", reason)``, ``("log_level", level)``, ``("preview", None)`` and
+``("shutdown", None)``; the worker sends ``("devices", {...})``, ``("progress", {...})``,
+``("finished", {...})`` and ``("frame", {...})``. A ``preview`` asks for one live-view frame
+(:mod:`wocfd.preview`): while idle the main thread grabs one, during a run the last image the
+run took is sent; at most one per ``preview.MIN_PERIOD_S``, and the robot never moves for it. The main
 thread connects the devices (with back-off), checks them while idle and runs one job at a
 time; a receiver thread takes the parent's messages, so an abort (and ``Robot.stop()``) gets
 through while a move blocks. When the parent goes away the worker aborts, stops the robot and
@@ -28,9 +31,10 @@ import time
 from multiprocessing.connection import Connection
 from typing import Any
 
-from . import __version__, geometry
+from . import __version__, geometry, preview
 from .config import Config
 from .errors import CalibrationAborted, CommandError, StoreError, WocfdError
+from .replay import RecordingRobot, replay_inputs
 from .store import Store, camera_identity
 
 log = logging.getLogger("wocfd.worker")
@@ -121,7 +125,9 @@ class _Observer:
 
     def on_image(self, image, stamp: float, detection: Any, purpose: str) -> None:
         target = self.job.config.calibration.target_px
-        self.audit.image(self.draw(image, detection, target), stamp, purpose, detection)
+        self.audit.image(self.draw(image, detection, target), stamp, purpose, detection,
+                         raw=image)
+        self.worker.last_image = (image, stamp, detection, target, purpose)
 
     def on_progress(self, fraction: float, message: str) -> None:
         percent = int(max(0.0, min(1.0, float(fraction))) * 100)
@@ -153,6 +159,11 @@ class DeviceWorker:
         self._send_lock = threading.Lock()
         self._reported = None
         self._draw = _drawer()
+        #: the live view: a frame was asked for; the last image a run took; frames sent
+        self.preview_wanted = threading.Event()
+        self.last_image: tuple | None = None
+        self._preview_seq = 0
+        self._preview_sent = 0.0
 
     # messages --------------------------------------------------------------------------------
     def send(self, kind: str, body: Any) -> None:
@@ -184,6 +195,12 @@ class DeviceWorker:
                 self.abort(body["reason"], body["run_id"])
             elif kind == "log_level":
                 logging.getLogger().setLevel(str(body).upper())
+            elif kind == "preview":
+                if self.job is not None:
+                    self.run_preview()
+                else:
+                    self.preview_wanted.set()
+                    self.wake.set()
             elif kind == "shutdown":
                 self.stopping.set()
                 self.wake.set()
@@ -218,6 +235,45 @@ class DeviceWorker:
 
     def progress(self, job: WorkerJob) -> None:
         self.send("progress", {"run_id": job.run_id, "percent": job.percent, "step": job.step})
+
+    # the live view ---------------------------------------------------------------------------
+    def _preview_due(self) -> bool:
+        now = time.monotonic()
+        if now - self._preview_sent < preview.MIN_PERIOD_S:
+            return False
+        self._preview_sent = now
+        self._preview_seq += 1
+        return True
+
+    def run_preview(self) -> None:
+        """During a run (receiver thread): the image the running step took last, if new."""
+        last = self.last_image
+        if last is None or not self._preview_due():
+            return
+        self.last_image = None
+        image, stamp, detection, target, purpose = last
+        try:
+            self.send("frame", preview.frame_message(
+                image, stamp, detection=detection, target_px=target, source="run",
+                purpose=purpose, seq=self._preview_seq))
+        except Exception as err:  # the live view must never disturb a run
+            log.debug("live view frame: %s", err)
+
+    def idle_preview(self) -> None:
+        """While idle (main thread, which owns the camera): grab one live frame if asked."""
+        if not self.preview_wanted.is_set() or self.camera is None or not self.camera.is_open:
+            return
+        wait = preview.MIN_PERIOD_S - (time.monotonic() - self._preview_sent)
+        if wait > 0.0:
+            time.sleep(wait)
+        self.preview_wanted.clear()
+        self._preview_due()
+        try:
+            self.send("frame", preview.live_frame(self.camera, self._preview_seq))
+        except Exception as err:
+            log.debug("live view frame: %s", err)
+            self.send("frame", {"jpeg": b"", "error": f"camera: {short(err)}",
+                                "seq": self._preview_seq, "source": "live"})
 
     # devices ---------------------------------------------------------------------------------
     def needs_connect(self) -> bool:
@@ -286,6 +342,7 @@ class DeviceWorker:
                 self.health_check()
                 self.report_devices()
                 self.wake.wait(HEALTH_PERIOD_S)
+                self.idle_preview()
                 continue
             before = (self.robot_error, self.camera_error)
             up = self.connect_missing()
@@ -380,8 +437,10 @@ class DeviceWorker:
             raise CommandError("05", "robot or camera not ready")
         if job.abort.is_set():
             raise CalibrationAborted("START", job.abort_reason or "aborted")
-        result = engine(self.robot, self.camera, spec, config.calibration,
-                        camera_calibration=cached, observer=observer, abort=job.abort)
+        observer.audit.note("replay", replay_inputs(spec, config.calibration, cached))
+        result = engine(RecordingRobot(self.robot, observer.audit), self.camera, spec,
+                        config.calibration, camera_calibration=cached, observer=observer,
+                        abort=job.abort)
         summary = result.to_dict()
         if job.verb == "VERIFY":
             drift_mm, drift_rad = geometry.frame_error(result.base_T_wobj,
