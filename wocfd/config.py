@@ -33,6 +33,7 @@ from .typed import coerce, dataclass_from_mapping
 DEFAULT_PATH = "/etc/wocfd/wocfd.yaml"
 DEFAULT_STATE_DIR = "/var/lib/wocfd"
 DEFAULT_PORT = 5020
+DEFAULT_WEB_PORT = 8020
 
 #: reply terminators a listener can be configured with
 TERMINATORS = {"CRLF": b"\r\n", "CR": b"\r", "LF": b"\n"}
@@ -73,6 +74,40 @@ class ServerConfig:
     @property
     def terminator_bytes(self) -> bytes:
         return TERMINATORS[self.terminator]
+
+
+@dataclass(frozen=True)
+class WebConfig:
+    """The web page, HTTP API and metrics (docs/http.md). The actions (CAL, VERIFY, ABORT) need
+    ``token``; without one the page is read-only. ``enabled: false`` serves nothing."""
+
+    enabled: bool = True
+    bind: str = "127.0.0.1"
+    port: int = DEFAULT_WEB_PORT
+    token: str = ""
+    actions: bool = True
+
+    def __post_init__(self):
+        if not 0 <= self.port <= 65535:
+            raise ValueError(f"port must be 0..65535, got {self.port}")
+        try:
+            ipaddress.ip_address(self.bind)
+        except ValueError:
+            raise ValueError(f"bind must be an IP address, got {self.bind!r}") from None
+        if self.token and (len(self.token) < 12 or not self.token.isprintable()
+                           or " " in self.token):
+            raise ValueError("token must be at least 12 printable characters without spaces")
+
+    @property
+    def loopback(self) -> bool:
+        return ipaddress.ip_address(self.bind).is_loopback
+
+    def problem(self) -> str:
+        """Why this combination may not run (empty when it may)."""
+        if self.enabled and self.actions and not self.token and not self.loopback:
+            return (f"required when web.bind ({self.bind}) is not a loopback address and "
+                    "web.actions is true: set a token, or web.actions: false for a read-only page")
+        return ""
 
 
 @dataclass(frozen=True)
@@ -119,6 +154,7 @@ class Config:
     server: ServerConfig = field(default_factory=ServerConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     audit: AuditConfig = field(default_factory=AuditConfig)
+    web: WebConfig = field(default_factory=WebConfig)
     state_dir: Path = Path(DEFAULT_STATE_DIR)
     log_level: str = "info"
 
@@ -154,7 +190,7 @@ class Config:
 # --- loading ---------------------------------------------------------------------------------
 
 _TOP_KEYS = ("robot", "camera", "work_objects", "calibration", "safety", "server", "verify",
-             "audit", "state_dir", "log_level")
+             "audit", "web", "state_dir", "log_level")
 
 
 def load_config(path: str | Path) -> Config:
@@ -222,8 +258,11 @@ def _parse(mapping: Any, source: str, errors: list[ConfigError]) -> Config | Non
     work_objects = _work_objects(mapping.get("work_objects"), source, errors)
     sections = {}
     for key, cls in (("calibration", CalibrationParams), ("safety", SafetyLimits),
-                     ("server", ServerConfig), ("verify", VerifyConfig), ("audit", AuditConfig)):
+                     ("server", ServerConfig), ("verify", VerifyConfig), ("audit", AuditConfig),
+                     ("web", WebConfig)):
         sections[key] = _dataclass(cls, mapping.get(key), source, key, errors)
+    if sections["web"] is not None and sections["web"].problem():
+        errors.append(ConfigError(source, "web.token", sections["web"].problem()))
     state_dir = _checked(mapping.get("state_dir", DEFAULT_STATE_DIR), str, source, "state_dir",
                          errors)
     if isinstance(state_dir, str) and not Path(state_dir).is_absolute():

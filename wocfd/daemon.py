@@ -196,6 +196,9 @@ class Daemon:
         self._status_text = ""
         self.server: CommandServer | None = None
         self.exit_code = 0
+        #: called with (kind, body) for every worker message and ("job_finished", job)
+        self.listeners: list = []
+        self.web = None  # wocfd.web.WebFace, when config.web.enabled
 
     @property
     def log_level(self) -> str:
@@ -229,7 +232,7 @@ class Daemon:
     def current_result(self, wobj: int) -> StoredResult | None:
         return self.store.current(wobj)
 
-    def start_job(self, verb: str, wobj: int, *, full: bool) -> Job:
+    def start_job(self, verb: str, wobj: int, *, full: bool, origin: str = "command port") -> Job:
         if self._stopping:
             raise CommandError("05", "shutting down")
         if self._job is not None:
@@ -251,12 +254,12 @@ class Daemon:
         sent = self.worker.send("job", {
             "run_id": job.run_id, "verb": verb, "wobj": wobj, "full": full, "config": config,
             "stored_base_T_wobj": None if stored is None else stored.base_T_wobj,
-            "stored_run_id": "" if stored is None else stored.run_id})
+            "stored_run_id": "" if stored is None else stored.run_id, "origin": origin})
         if not sent:
             raise CommandError("05", "device worker not running")
         self._job = job
-        log.info("%s work object %d started (run %s%s)", verb, wobj, job.run_id,
-                 ", full recalibration" if full else "")
+        log.info("%s work object %d started from the %s (run %s%s)", verb, wobj, origin,
+                 job.run_id, ", full recalibration" if full else "")
         self._update_status()
         return job
 
@@ -272,8 +275,21 @@ class Daemon:
                 self.worker.send("abort", {"run_id": job.run_id, "reason": reason})
         return True
 
+    def request_frame(self) -> bool:
+        """Ask the device worker for one live-view frame (it rate-limits and never moves the
+        robot); it arrives as a ``frame`` message to the listeners."""
+        return self.worker is not None and self.worker.send("preview", None)
+
+    def _tell(self, kind: str, body) -> None:
+        for listener in list(self.listeners):
+            try:
+                listener(kind, body)
+            except Exception:  # a listener's bug must not cut the daemon off from its worker
+                log.exception("listener of %r", kind)
+
     # messages from the worker ----------------------------------------------------------------
     def _on_worker_message(self, kind: str, body: dict) -> None:
+        self._tell(kind, body)
         if kind == "devices":
             self.robot_error = body["robot_error"]
             self.camera_error = body["camera_error"]
@@ -296,6 +312,7 @@ class Daemon:
         self._job = None
         self._last = job
         job.done.set()
+        self._tell("job_finished", job)
         if job.code is None:
             log.info("%s work object %d finished", job.verb, job.wobj)
         else:
@@ -409,9 +426,11 @@ class Daemon:
                 kept.append(f"server.bind/port ({old.server.bind}:{old.server.port})")
             if new.state_dir != old.state_dir:
                 kept.append(f"state_dir ({old.state_dir})")
+            if new.web != old.web:
+                kept.append("web (as started)")
             new = new.replace(server=dataclasses.replace(new.server, bind=old.server.bind,
                                                          port=old.server.port),
-                              state_dir=old.state_dir)
+                              state_dir=old.state_dir, web=old.web)
             if kept:
                 log.warning("reload: %s changed; that takes a restart, keeping %s",
                             ", ".join(k.split(" ")[0] for k in kept), ", ".join(kept))
@@ -466,6 +485,10 @@ class Daemon:
             host, port = self.server.address
             log.info("wocfd %s listening on %s:%d (state in %s)", __version__, host, port,
                      self.config.state_dir)
+            if self.config.web.enabled:
+                from .web import WebFace
+                self.web = WebFace(self)
+                await self.web.start()
             tasks.append(asyncio.create_task(self._supervise(), name="worker"))
             interval = watchdog_interval_s()
             if interval:
@@ -501,6 +524,8 @@ class Daemon:
         await asyncio.sleep(0.2)  # let waiting CALW clients write their replies
         if self.server is not None:
             await self.server.close()
+        if self.web is not None:
+            await self.web.close()
         if self.worker is not None:
             await self.worker.stop()
         for task in tasks:

@@ -40,6 +40,12 @@ def register(subparsers) -> None:
     serve.add_argument("--state-dir", metavar="DIR",
                        help="state directory (overrides the config; --sim: default a "
                             "temporary directory removed at exit)")
+    serve.add_argument("--web-port", type=int, metavar="N",
+                       help="port of the web page and HTTP API (overrides the config's web.port; "
+                            "0 = any free port)")
+    serve.add_argument("--web-token", metavar="T",
+                       help="token that enables the web page's actions (overrides web.token)")
+    serve.add_argument("--no-web", action="store_true", help="serve no web page")
     serve.set_defaults(func=run_serve)
 
     check = subparsers.add_parser(
@@ -141,7 +147,15 @@ def run_serve(args: argparse.Namespace) -> int:
                 port=args.port if args.port is not None else cfg.server.port)
             if args.state_dir:
                 cfg = cfg.replace(state_dir=Path(args.state_dir).resolve())
-            return cfg.replace(server=server)
+            web = cfg.web
+            if args.web_port is not None or args.web_token is not None or args.no_web:
+                web = dataclasses.replace(
+                    web, port=web.port if args.web_port is None else args.web_port,
+                    token=web.token if args.web_token is None else args.web_token,
+                    enabled=web.enabled and not args.no_web)
+                if web.problem():
+                    raise ValueError(f"web: {web.problem()}")
+            return cfg.replace(server=server, web=web)
 
         try:
             config = overrides(config)

@@ -96,6 +96,7 @@ class WorkerJob:
     config: Config
     stored_base_T_wobj: Any = None
     stored_run_id: str = ""
+    origin: str = ""
     abort: threading.Event = dataclasses.field(default_factory=threading.Event)
     abort_reason: str = ""
     percent: int = 0
@@ -381,7 +382,8 @@ class DeviceWorker:
             spec = config.work_object(job.wobj)
             audit = self.store.begin_audit(job.run_id, {
                 "verb": job.verb, "work_object": {"id": spec.id, "name": spec.name},
-                "full": job.full, "wocfd_version": __version__, "config": config.source,
+                "full": job.full, "origin": job.origin, "wocfd_version": __version__,
+                "config": config.source,
                 "devices": {"robot": dict(config.robot), "camera": dict(config.camera)}})
             observer = _Observer(self, job, audit, self._draw)
             outcome = self.calibrate(job, config, spec, observer)
