@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 LISTENING = re.compile(r"listening on 127\.0\.0\.1:(\d+)")
+WEB = re.compile(r"web page on http://127\.0\.0\.1:(\d+)/")
 
 
 class Client:
@@ -65,22 +66,30 @@ class DaemonProcess:
         self.log_level = log_level
         self.proc: subprocess.Popen | None = None
         self.port = 0
+        self.web_port = 0
 
     def start(self, timeout: float = 60.0) -> "DaemonProcess":
         self._log = open(self.log_path, "ab")
         offset = self.log_path.stat().st_size
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "wocfd", "--log-level", self.log_level, "serve",
-             *self.serve_args, "--bind", "127.0.0.1", "--port", "0"],
+             "--web-port", "0", *self.serve_args, "--bind", "127.0.0.1", "--port", "0"],
             stdin=subprocess.DEVNULL, stdout=self._log, stderr=self._log, env=self.env,
             start_new_session=True)  # its own process group: the daemon and its worker
         deadline = time.monotonic() + timeout
+        listening_at = None
         while time.monotonic() < deadline:
             text = self.log_path.read_bytes()[offset:].decode(errors="replace")
             match = LISTENING.search(text)
             if match:
                 self.port = int(match.group(1))
-                return self
+                if listening_at is None:
+                    listening_at = time.monotonic()
+                web = WEB.search(text)
+                # the web page starts right after the command port, unless it is switched off
+                if web or time.monotonic() - listening_at > 3.0:
+                    self.web_port = int(web.group(1)) if web else 0
+                    return self
             if self.proc.poll() is not None:
                 self._log.close()
                 raise RuntimeError(f"wocfd serve exited with {self.proc.returncode}:\n{text}")

@@ -488,7 +488,12 @@ class Daemon:
             if self.config.web.enabled:
                 from .web import WebFace
                 self.web = WebFace(self)
-                await self.web.start()
+                try:
+                    await self.web.start()
+                except OSError as err:  # the cell runs on without its page
+                    log.error("web page not started on %s:%d: %s; the command port runs on",
+                              self.config.web.bind, self.config.web.port, err)
+                    self.web = None
             tasks.append(asyncio.create_task(self._supervise(), name="worker"))
             interval = watchdog_interval_s()
             if interval:

@@ -21,14 +21,17 @@ from typing import Any
 import numpy as np
 
 from . import errors, geometry
-from .calibration.model import (CalibrationParams, CameraCalibration, DesignatedPoint,
-                                WorkObjectSpec)
+from .calibration.model import (
+    CalibrationParams,
+    CameraCalibration,
+    DesignatedPoint,
+    WorkObjectSpec,
+)
 from .clock import SimClock
 from .errors import StoreError, WocfdError
 from .plugins import Frame
 from .safety import MotionGate, SafetyLimits
 from .store import read_json
-
 
 # --- recording -------------------------------------------------------------------------------
 

@@ -115,7 +115,11 @@ class WebFace:
         self.runner = web.AppRunner(self.build_app(), access_log=None, shutdown_timeout=1.0)
         await self.runner.setup()
         site = web.TCPSite(self.runner, self.cfg.bind, self.cfg.port, reuse_address=True)
-        await site.start()
+        try:
+            await site.start()
+        except OSError:
+            await self.close()
+            raise
         self.address = self.runner.addresses[0][:2]
         mode = ("actions with the token" if self.cfg.actions and self.cfg.token else
                 "read-only" + ("" if self.cfg.actions else " (web.actions: false)") +
@@ -337,7 +341,7 @@ class WebFace:
                     quiet = time.monotonic()
                 try:
                     await asyncio.wait_for(asyncio.shield(self._tick), 1.0)
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     pass
         except (ConnectionError, asyncio.CancelledError):
             pass
@@ -375,7 +379,7 @@ class WebFace:
                 self.daemon.request_frame()
             try:
                 await asyncio.wait_for(asyncio.shield(self._tick), min(left, 0.5))
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 pass
 
     # work objects ---------------------------------------------------------------------------

@@ -4,6 +4,7 @@ from the daemon's status, the store and the state-machine table. Pure functions 
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -162,7 +163,7 @@ def step_durations(record: Mapping[str, Any]) -> dict[str, float]:
     """Seconds spent in each state of a run, from its transitions."""
     out: dict[str, float] = {}
     transitions = record.get("transitions") or []
-    for this, nxt in zip(transitions, transitions[1:]):
+    for this, nxt in itertools.pairwise(transitions):
         out[this["to"]] = out.get(this["to"], 0.0) + float(nxt["t_s"]) - float(this["t_s"])
     return out
 
