@@ -43,8 +43,10 @@ API = "/api/v1"
 MAX_BODY = 16 * 1024
 #: a live-view client waits this long for a new frame
 FRAME_WAIT_S = 3.0
-#: the daemon asks the worker for a frame at most this often, however many clients watch
-FRAME_PERIOD_S = 0.1
+#: while someone watched the live view this recently, each frame asks for the next one (the
+#: worker paces them, preview.MIN_PERIOD_S); a stalled stream is asked again after FRAME_RETRY_S
+FRAME_WATCH_S = 1.0
+FRAME_RETRY_S = 0.5
 MAX_EVENT_STREAMS = 32
 MAX_SESSIONS = 64
 SESSION_S = 12 * 3600.0
@@ -76,6 +78,7 @@ class WebFace:
         self._frame: dict[str, Any] | None = None
         self._frame_seq = 0
         self._frame_asked = 0.0
+        self._watched_until = 0.0
         self._tick: asyncio.Future | None = None
         self._streams: set[asyncio.Task] = set()
         self._summaries: dict[str, dict[str, Any]] = {}
@@ -140,6 +143,8 @@ class WebFace:
         if kind == "frame":
             self._frame_seq += 1
             self._frame = {**body, "seq": self._frame_seq}
+            if time.monotonic() < self._watched_until:  # keep the frames coming
+                self._ask_frame()
         elif kind == "job_finished":
             asyncio.get_running_loop().run_in_executor(None, self._count_run, body.run_id,
                                                        body.wobj)
@@ -364,21 +369,26 @@ class WebFace:
         return web.Response(body=frame["jpeg"], content_type="image/jpeg",
                             headers={"X-Wocfd-Frame": json.dumps(meta)})
 
+    def _ask_frame(self) -> None:
+        self._frame_asked = time.monotonic()
+        self.daemon.request_frame()
+
     async def _next_frame(self, after: int) -> dict[str, Any] | None:
-        deadline = time.monotonic() + FRAME_WAIT_S
+        start = time.monotonic()
+        self._watched_until = start + FRAME_WATCH_S
+        deadline = start + FRAME_WAIT_S
         while True:
             frame = self._frame
             if frame is not None and frame["seq"] > after:
                 return frame
-            left = deadline - time.monotonic()
-            if left <= 0.0:
-                return frame
             now = time.monotonic()
-            if now - self._frame_asked >= FRAME_PERIOD_S:
-                self._frame_asked = now
-                self.daemon.request_frame()
+            if now >= deadline:
+                return frame
+            if now - self._frame_asked >= FRAME_RETRY_S:
+                self._ask_frame()
+            wait = min(deadline, self._frame_asked + FRAME_RETRY_S) - now
             try:
-                await asyncio.wait_for(asyncio.shield(self._tick), min(left, 0.5))
+                await asyncio.wait_for(asyncio.shield(self._tick), max(wait, 0.01))
             except TimeoutError:
                 pass
 

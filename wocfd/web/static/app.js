@@ -61,6 +61,8 @@ async function loadSession() {
   document.getElementById("signed-in").hidden = !session.signed_in;
   document.getElementById("read-only").hidden = session.actions;
   document.querySelectorAll("[data-action]").forEach(b => { b.disabled = !session.signed_in; });
+  const hint = document.getElementById("signin-hint");
+  if (hint) hint.hidden = session.signed_in;
 }
 
 document.getElementById("signin").addEventListener("submit", async (ev) => {
@@ -129,9 +131,24 @@ function frameLoop(img, onMeta, onError) {
 }
 
 // --- pages ------------------------------------------------------------------------------------
+// A <dl> whose rows keep their elements: set(id, text) changes only the text.
+function factList(rows) {
+  const dl = el("dl", { class: "facts" });
+  const cells = {};
+  for (const [id, label] of rows) {
+    cells[id] = el("dd", { id }, "–");
+    dl.append(el("dt", {}, label), cells[id]);
+  }
+  dl.set = (id, text) => { if (cells[id].textContent !== String(text)) cells[id].textContent = text; };
+  return dl;
+}
+
 function cameraPage(main) {
   const img = el("img", { id: "live", class: "view", alt: "live camera view" });
-  const facts = el("dl", { class: "facts", id: "camera-facts" });
+  const facts = factList([["frame-state", "frame"], ["frame-source", "source"], ["frame-size", "image"],
+    ["cusp", "cusp"], ["offset", "offset from centre"], ["focus", "focus (Laplacian variance)"],
+    ["contrast", "contrast (2–98 %)"], ["fps", "frames per second"]]);
+  facts.id = "camera-facts";
   const rate = { times: [] };
   main.append(el("h1", {}, "Camera"),
     el("div", { class: "grid" },
@@ -139,8 +156,7 @@ function cameraPage(main) {
       el("div", { class: "card" }, facts,
         el("p", { class: "muted" }, "The live view only reads the camera: the robot never moves for it. " +
           "Blue cross: the image centre; red ring and green legs: the detected cusp."))));
-  const show = (rows) => { facts.replaceChildren(...rows.flatMap(([k, v, id]) => [el("dt", {}, k), el("dd", { id }, v)])); };
-  show([["frame", "waiting…", "frame-state"]]);
+  facts.set("frame-state", "waiting…");
   return frameLoop(img, (m) => {
     const now = performance.now();
     rate.times.push(now);
@@ -148,25 +164,24 @@ function cameraPage(main) {
     const fps = rate.times.length > 1 ? (rate.times.length - 1) / ((now - rate.times[0]) / 1000) : 0;
     const d = m.detection;
     const c = m.centre_px || [0, 0];
-    show([
-      ["source", m.source === "run" ? `the running calibration (${m.purpose})` : "live", "frame-source"],
-      ["image", `${m.width} × ${m.height} px`, "frame-size"],
-      ["cusp", d ? `(${fmt(d.u, 2)}, ${fmt(d.v, 2)}) px, score ${fmt(d.score, 2)}` : `none: ${m.error || "not found"}`, "cusp"],
-      ["offset from centre", d ? `(${fmt(d.u - c[0], 2)}, ${fmt(d.v - c[1], 2)}) px` : "–", "offset"],
-      ["focus (Laplacian variance)", fmt(m.focus, 1), "focus"],
-      ["contrast (2–98 %)", fmt(m.contrast, 0), "contrast"],
-      ["frames per second", fmt(fps, 1), "fps"],
-    ]);
-  }, (why) => show([["frame", why, "frame-state"]]));
+    facts.set("frame-state", `#${m.seq}`);
+    facts.set("frame-source", m.source === "run" ? `the running calibration (${m.purpose})` : "live");
+    facts.set("frame-size", `${m.width} × ${m.height} px`);
+    facts.set("cusp", d ? `(${fmt(d.u, 2)}, ${fmt(d.v, 2)}) px, score ${fmt(d.score, 2)}` : `none: ${m.error || "not found"}`);
+    facts.set("offset", d ? `(${fmt(d.u - c[0], 2)}, ${fmt(d.v - c[1], 2)}) px` : "–");
+    facts.set("focus", fmt(m.focus, 1));
+    facts.set("contrast", fmt(m.contrast, 0));
+    facts.set("fps", fmt(fps, 1));
+  }, (why) => facts.set("frame-state", why));
 }
 
 async function drawDiagram(svg) {
   const d = await getJSON("/machine");
-  const W = 150, H = 44, GX = 40, GY = 56;
-  const width = d.columns * (W + GX), height = d.rows * (H + GY) + 10;
+  const W = 150, H = 44, GX = 40, GY = 56, TOP = 44;
+  const width = d.columns * (W + GX), height = TOP + d.rows * (H + GY);
   svg.setAttribute("viewBox", `0 0 ${width} ${height}`);
   const pos = {};
-  d.nodes.forEach(n => { pos[n.id] = { x: 10 + n.col * (W + GX), y: 10 + n.row * (H + GY) }; });
+  d.nodes.forEach(n => { pos[n.id] = { x: 10 + n.col * (W + GX), y: TOP + n.row * (H + GY) }; });
   svg.append(el("svg:defs", {}, el("svg:marker", { id: "arrow", viewBox: "0 0 10 10", refX: 10, refY: 5,
     markerWidth: 7, markerHeight: 7, orient: "auto-start-reverse" }, el("svg:path", { d: "M0,0 L10,5 L0,10 z", fill: "#68737d" }))));
   for (const e of d.edges) {
@@ -174,8 +189,10 @@ async function drawDiagram(svg) {
     let x1 = a.x + W / 2, y1 = a.y + H / 2, x2 = b.x + W / 2, y2 = b.y + H / 2;
     if (a.y === b.y) { x1 = a.x + W; x2 = b.x; if (b.x < a.x) { x1 = a.x; x2 = b.x + W; } }
     else { y1 = a.y + H; y2 = b.y; }
+    // a jump along the main row (a shortcut such as IDLE -> POINTS) arcs over the boxes between
     const curved = a.y === b.y && Math.abs(b.x - a.x) > W + GX;
-    const path = curved ? `M${x1 - 20},${a.y} C${x1},${a.y - 30} ${x2 - W},${b.y - 30} ${x2 + W / 2 - 20},${b.y}`
+    const ax = a.x + W / 2, bx = b.x + W / 2;
+    const path = curved ? `M${ax},${a.y} C${ax},${a.y - TOP + 6} ${bx},${b.y - TOP + 6} ${bx},${b.y}`
                         : `M${x1},${y1} L${x2},${y2}`;
     svg.append(el("svg:path", { d: path, fill: "none", stroke: e.side ? "#c9ced3" : "#68737d",
       "stroke-width": e.side ? 1 : 1.6, "marker-end": "url(#arrow)" },
@@ -209,7 +226,7 @@ function actionsCard(wobjs) {
     } }, label);
   return el("div", { class: "card actions" }, el("h2", {}, "Actions"),
     session.actions ? null : el("p", { class: "muted" }, "Read-only: the daemon has no web token configured."),
-    session.actions && !session.signed_in ? el("p", { class: "muted" }, "Sign in with the token (top right) to start runs.") : null,
+    session.actions ? el("p", { class: "muted", id: "signin-hint", hidden: session.signed_in }, "Sign in with the token (top right) to start runs.") : null,
     el("label", {}, "work object ", select), el("br"),
     act("CAL", "btn-cal", (w) => post(`/work-objects/${w}/calibrate`, { full: false })),
     act("CAL FULL", "btn-cal-full", (w) => post(`/work-objects/${w}/calibrate`, { full: true })),
@@ -219,7 +236,9 @@ function actionsCard(wobjs) {
 
 async function statusPage(main) {
   const svg = el("svg:svg", { id: "diagram", width: "100%", role: "img", "aria-label": "calibration state machine" });
-  const bar = el("div", {}), facts = el("dl", { class: "facts" });
+  const bar = el("div", {});
+  const facts = factList([["percent", "progress"], ["step", "step"], ["code", "error code"],
+    ["robot", "robot"], ["camera", "camera"], ["status-line", "command port"], ["run-id", "run"]]);
   const img = el("img", { id: "step-image", class: "view", alt: "the image the running step took last" });
   const wobjs = (await getJSON("/work-objects")).work_objects;
   main.append(el("h1", {}, "Status"),
@@ -233,11 +252,13 @@ async function statusPage(main) {
   const unwatch = watchStatus((s) => {
     document.getElementById("state").textContent = s.state + (s.verb ? ` ${s.verb} ${s.work_object}` : "");
     bar.style.width = `${s.state === "BUSY" ? s.percent : (s.state === "DONE" ? 100 : 0)}%`;
-    facts.replaceChildren(...[["progress", `${s.percent} %`, "percent"], ["step", s.step || "–", "step"],
-      ["error code", s.code || "–", "code"], ["robot", s.devices.robot.ready ? "ready" : s.devices.robot.error, "robot"],
-      ["camera", s.devices.camera.ready ? "ready" : s.devices.camera.error, "camera"],
-      ["command port", s.status_line, "status-line"], ["run", s.run_id || "–", "run-id"]]
-      .flatMap(([k, v, id]) => [el("dt", {}, k), el("dd", { id }, v)]));
+    facts.set("percent", `${s.percent} %`);
+    facts.set("step", s.step || "–");
+    facts.set("code", s.code || "–");
+    facts.set("robot", s.devices.robot.ready ? "ready" : s.devices.robot.error);
+    facts.set("camera", s.devices.camera.ready ? "ready" : s.devices.camera.error);
+    facts.set("status-line", s.status_line);
+    facts.set("run-id", s.run_id || "–");
     highlight(svg, s.machine_state, s.state);
     if (s.state === "BUSY" && !frames) frames = frameLoop(img, () => {}, () => {});
     if (s.state !== "BUSY" && frames) { frames(); frames = null; }
@@ -246,7 +267,7 @@ async function statusPage(main) {
 }
 
 function driftPlot(points) {
-  const W = 720, H = 260, L = 56, R = 14, T = 14, B = 40;
+  const W = 720, H = 260, L = 56, R = 14, T = 24, B = 40;
   const svg = el("svg:svg", { id: "drift-plot", viewBox: `0 0 ${W} ${H}`, width: "100%", role: "img", "aria-label": "drift over time" });
   svg.append(el("svg:rect", { x: 0, y: 0, width: W, height: H, fill: "#fff" }));
   if (!points.length) {
@@ -264,7 +285,7 @@ function driftPlot(points) {
     svg.append(el("svg:text", { x: L - 6, y: Y(v) + 4, "text-anchor": "end", "font-size": 11 }, v.toFixed(3)),
                el("svg:line", { x1: L, y1: Y(v), x2: W - R, y2: Y(v), stroke: "#eef0f2" }));
   }
-  svg.append(el("svg:text", { x: 12, y: T + 4, "font-size": 11, fill: "#68737d" }, "mm"),
+  svg.append(el("svg:text", { x: L - 6, y: 12, "font-size": 11, fill: "#68737d", "text-anchor": "end" }, "drift, mm"),
              el("svg:text", { x: L, y: H - 12, "font-size": 11, fill: "#68737d" }, new Date(t0).toISOString().slice(0, 19).replace("T", " ")),
              el("svg:text", { x: W - R, y: H - 12, "font-size": 11, fill: "#68737d", "text-anchor": "end" }, new Date(t1).toISOString().slice(0, 19).replace("T", " ")));
   points.forEach((p, i) => {
