@@ -192,6 +192,8 @@ class ReplayCamera:
         if not name:
             raise ReplayError("the record keeps no raw images (audit.images was off, or it was "
                               "written by a wocfd before raw images were kept)")
+        if not (self.run_dir / name).is_file():
+            raise ReplayError(f"{self.run_dir / name}: the raw image is missing")
         image = cv2.imread(str(self.run_dir / name), cv2.IMREAD_UNCHANGED)
         if image is None or image.ndim != 2:
             raise ReplayError(f"{self.run_dir / name}: not a readable grey PNG")
@@ -299,7 +301,10 @@ def replay_run(run_dir: str | Path, locate=None) -> ReplayReport:
     except ReplayError as err:
         outcome, message = "DIVERGED", str(err)
     except WocfdError as err:
-        outcome, message = "FAILED", str(err)
+        if isinstance(err.__cause__, ReplayError):  # the engine names the step it was in
+            outcome, message = "DIVERGED", str(err.__cause__)
+        else:
+            outcome, message = "FAILED", str(err)
     recorded_result = (record.get("result") or {}).get("calibration") or {}
     recorded = (np.asarray(recorded_result["base_T_wobj"], float)
                 if "base_T_wobj" in recorded_result else None)
