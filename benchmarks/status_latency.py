@@ -6,6 +6,10 @@ back to back, ``FULL`` every time so each run has the camera steps), and lets N 
 calibration) and of the others. Results: docs/benchmarks.md, "Command port".
 
     .venv/bin/python benchmarks/status_latency.py --clients 8 --rate-hz 10 --seconds 60
+
+``--browser`` adds a headless Chromium (Debian's ``chromium`` and ``chromium-driver``, through
+Selenium) with two windows on the web page: the status page (server-sent events, the step's
+images) and the live camera; it prints the frames per second the camera page counted.
 """
 
 from __future__ import annotations
@@ -62,6 +66,36 @@ def summary(name: str, values: list[float]) -> str:
             f"max={max(values):.2f} ms")
 
 
+def open_browser(web_port: int):
+    """Headless Chromium with the status page and the live camera open, each in a window."""
+    import shutil
+
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    profile = tempfile.mkdtemp(prefix="wocfd-bench-chromium-")
+    options = webdriver.ChromeOptions()
+    options.binary_location = shutil.which("chromium")
+    for arg in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+                "--no-first-run", "--disable-background-networking",
+                "--disable-component-update", "--disable-sync", "--disable-dev-shm-usage",
+                "--disable-background-timer-throttling", "--disable-renderer-backgrounding",
+                f"--user-data-dir={profile}", "--window-size=1280,900"):
+        options.add_argument(arg)
+    driver = webdriver.Chrome(service=Service(shutil.which("chromedriver")), options=options)
+    driver.get(f"http://127.0.0.1:{web_port}/status")
+    driver.switch_to.new_window("window")
+    driver.get(f"http://127.0.0.1:{web_port}/camera")
+    return driver, profile
+
+
+def camera_fps(driver) -> str:
+    try:
+        return driver.find_element("id", "fps").text
+    except Exception as err:  # report, do not hide
+        return repr(err)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--clients", type=int, default=8)
@@ -70,6 +104,8 @@ def main() -> int:
     parser.add_argument("--scene", help="scene file (default: the bundled default scene)")
     parser.add_argument("--idle", action="store_true",
                         help="no calibrations: the baseline of the machine and the client")
+    parser.add_argument("--browser", action="store_true",
+                        help="a headless Chromium watches the status page and the live camera")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="wocfd-bench-") as tmp:
         serve = ["--sim", "--state-dir", str(Path(tmp) / "state")]
@@ -78,6 +114,7 @@ def main() -> int:
         daemon = DaemonProcess(Path(tmp), *serve).start()
         try:
             daemon.wait_status(lambda r: r == "OK,STATUS,IDLE", timeout=60)
+            browser = open_browser(daemon.web_port) if args.browser else None
             stop = threading.Event()
             busy: list[float] = []
             other: list[float] = []
@@ -92,11 +129,16 @@ def main() -> int:
             for t in pollers:
                 t.start()
             time.sleep(args.seconds)
+            fps = camera_fps(browser[0]) if browser else ""
             stop.set()
             for t in pollers:
                 t.join(30)
             if not args.idle:
                 cal.join(600)
+            if browser:
+                browser[0].quit()
+                import shutil
+                shutil.rmtree(browser[1], ignore_errors=True)
         finally:
             code = daemon.stop()
         ok = [d for r, d in outcomes if r == "OK,CALW,1"]
@@ -106,6 +148,8 @@ def main() -> int:
               + (f", {sum(ok) / len(ok):.1f} s wall each" if ok else ""))
         print(summary("STATUS while BUSY", busy))
         print(summary("STATUS otherwise", other))
+        if args.browser:
+            print(f"browser: status page and live camera open; camera page at the end: {fps} fps")
         print(f"errors: {len(errors)}" + (f" (first: {errors[0]})" if errors else ""))
         print(f"daemon exit code: {code}")
         return 0 if not errors and code == 0 and len(ok) == len(outcomes) else 1
