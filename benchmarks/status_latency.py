@@ -66,8 +66,11 @@ def summary(name: str, values: list[float]) -> str:
             f"max={max(values):.2f} ms")
 
 
-def open_browser(web_port: int):
-    """Headless Chromium with the status page and the live camera open, each in a window."""
+def open_browser(web_port: int, nice: int = 0):
+    """Headless Chromium with the status page and the live camera open, each in a window;
+    ``nice`` > 0 runs the browser at that lower CPU priority (as if it were on another
+    machine: the daemon gets the CPU first)."""
+    import os
     import shutil
 
     from selenium import webdriver
@@ -82,7 +85,14 @@ def open_browser(web_port: int):
                 "--disable-background-timer-throttling", "--disable-renderer-backgrounding",
                 f"--user-data-dir={profile}", "--window-size=1280,900"):
         options.add_argument(arg)
-    driver = webdriver.Chrome(service=Service(shutil.which("chromedriver")), options=options)
+    driver_path = shutil.which("chromedriver")
+    if nice > 0:
+        wrapper = os.path.join(profile, "chromedriver-niced")
+        with open(wrapper, "w") as fh:
+            fh.write(f"#!/bin/sh\nexec nice -n {int(nice)} {driver_path} \"$@\"\n")
+        os.chmod(wrapper, 0o755)
+        driver_path = wrapper
+    driver = webdriver.Chrome(service=Service(driver_path), options=options)
     driver.get(f"http://127.0.0.1:{web_port}/status")
     driver.switch_to.new_window("window")
     driver.get(f"http://127.0.0.1:{web_port}/camera")
@@ -106,6 +116,8 @@ def main() -> int:
                         help="no calibrations: the baseline of the machine and the client")
     parser.add_argument("--browser", action="store_true",
                         help="a headless Chromium watches the status page and the live camera")
+    parser.add_argument("--browser-nice", type=int, default=0, metavar="N",
+                        help="run that browser at nice N (a stand-in for a browser elsewhere)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="wocfd-bench-") as tmp:
         serve = ["--sim", "--state-dir", str(Path(tmp) / "state")]
@@ -114,7 +126,7 @@ def main() -> int:
         daemon = DaemonProcess(Path(tmp), *serve).start()
         try:
             daemon.wait_status(lambda r: r == "OK,STATUS,IDLE", timeout=60)
-            browser = open_browser(daemon.web_port) if args.browser else None
+            browser = open_browser(daemon.web_port, args.browser_nice) if args.browser else None
             stop = threading.Event()
             busy: list[float] = []
             other: list[float] = []
@@ -149,7 +161,8 @@ def main() -> int:
         print(summary("STATUS while BUSY", busy))
         print(summary("STATUS otherwise", other))
         if args.browser:
-            print(f"browser: status page and live camera open; camera page at the end: {fps} fps")
+            print(f"browser (nice {args.browser_nice}): status page and live camera open; camera "
+                  f"page at the end: {fps} fps")
         print(f"errors: {len(errors)}" + (f" (first: {errors[0]})" if errors else ""))
         print(f"daemon exit code: {code}")
         return 0 if not errors and code == 0 and len(ok) == len(outcomes) else 1

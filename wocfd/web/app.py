@@ -194,7 +194,7 @@ class WebFace:
                 return error_response(exc.status, exc.reason)
             raise
         except CommandError as err:
-            return error_response(_HTTP_STATUS.get(err.code, 400), err.text, err.code)
+            return error_response(_HTTP_STATUS.get(str(err.code), 400), err.text, str(err.code))
         except StoreError as err:
             log.error("web: %s %s: %s", request.method, request.path, err)
             return error_response(500, "stored data unreadable; see the log", "13")
