@@ -31,7 +31,7 @@ from typing import Any
 
 from aiohttp import web
 
-from ..errors import CommandError, StoreError
+from ..errors import CommandError, ErrorCode, StoreError
 from ..server import parse_wobj, peer_allowed
 from . import views
 from .metrics import CONTENT_TYPE, CellMetrics
@@ -57,7 +57,10 @@ PAGES = ("/", "/camera", "/status", "/work-objects", "/work-objects/{wobj}", "/r
          "/runs/{run_id}")
 CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob:; "
        "connect-src 'self'; base-uri 'none'; form-action 'self'; frame-ancestors 'none'")
-_HTTP_STATUS = {"02": 400, "03": 400, "04": 409, "05": 503, "06": 409, "13": 500, "99": 500}
+#: HTTP status of a refusal with the command port's code (others: 400)
+_HTTP_STATUS = {ErrorCode.WRONG_ARGUMENT_COUNT: 400, ErrorCode.INVALID_ARGUMENT: 400,
+                ErrorCode.BUSY: 409, ErrorCode.NOT_READY: 503, ErrorCode.NO_RESULT: 409,
+                ErrorCode.STORE_UNREADABLE: 500, ErrorCode.INTERNAL: 500}
 
 
 def error_response(status: int, text: str, code: str | None = None) -> web.Response:
@@ -194,10 +197,11 @@ class WebFace:
                 return error_response(exc.status, exc.reason)
             raise
         except CommandError as err:
-            return error_response(_HTTP_STATUS.get(str(err.code), 400), err.text, str(err.code))
+            return error_response(_HTTP_STATUS.get(err.code, 400), err.text, str(err.code))
         except StoreError as err:
             log.error("web: %s %s: %s", request.method, request.path, err)
-            return error_response(500, "stored data unreadable; see the log", "13")
+            return error_response(500, "stored data unreadable; see the log",
+                                  str(ErrorCode.STORE_UNREADABLE))
 
     @web.middleware
     async def _headers(self, request: web.Request, handler):
@@ -360,11 +364,11 @@ class WebFace:
         numbers in the ``X-Wocfd-Frame`` header (JSON). Waits up to 3 s for a new one."""
         after = request.query.get("after", "0")
         if not after.isdigit() or len(after) > 12:
-            raise CommandError("03", "after must be a frame number")
+            raise CommandError(ErrorCode.INVALID_ARGUMENT, "after must be a frame number")
         frame = await self._next_frame(int(after))
         if frame is None or not frame.get("jpeg"):
             why = (frame or {}).get("error") or self.daemon.camera_error or "no frame"
-            raise CommandError("05", f"camera not ready: {why}")
+            raise CommandError(ErrorCode.NOT_READY, f"camera not ready: {why}")
         meta = {k: v for k, v in frame.items() if k != "jpeg"}
         return web.Response(body=frame["jpeg"], content_type="image/jpeg",
                             headers={"X-Wocfd-Frame": json.dumps(meta)})
@@ -397,7 +401,7 @@ class WebFace:
         try:
             return parse_wobj(request.match_info["wobj"], self.daemon.work_object_ids())
         except CommandError as err:
-            raise _http(404, err.text, "03") from None
+            raise _http(404, err.text, str(err.code)) from None
 
     async def work_objects(self, request: web.Request) -> web.Response:
         def read():
@@ -459,7 +463,7 @@ class WebFace:
     async def runs(self, request: web.Request) -> web.Response:
         limit = request.query.get("limit", "200")
         if not limit.isdigit():
-            raise CommandError("03", "limit must be a number")
+            raise CommandError(ErrorCode.INVALID_ARGUMENT, "limit must be a number")
         summaries = await _in_thread(self._run_summaries)
         return web.json_response({"runs": summaries[:int(limit)]})
 
@@ -472,7 +476,7 @@ class WebFace:
         run_id, n = request.match_info["run_id"], request.match_info["n"]
         kind = request.query.get("kind", "annotated")
         if kind not in ("raw", "annotated"):
-            raise CommandError("03", "kind must be raw or annotated")
+            raise CommandError(ErrorCode.INVALID_ARGUMENT, "kind must be raw or annotated")
 
         def read() -> bytes:
             record = self._record(run_id)
@@ -497,7 +501,7 @@ class WebFace:
         body = await _json_body(request)
         full = body.get("full", False)
         if not isinstance(full, bool):
-            raise CommandError("03", "full must be true or false")
+            raise CommandError(ErrorCode.INVALID_ARGUMENT, "full must be true or false")
         return self._start(request, who, "CAL", wobj, full)
 
     async def verify(self, request: web.Request) -> web.Response:
@@ -545,9 +549,9 @@ async def _json_body(request: web.Request) -> dict[str, Any]:
     try:
         body = json.loads(raw)
     except (UnicodeDecodeError, json.JSONDecodeError):
-        raise CommandError("03", "the body must be a JSON object") from None
+        raise CommandError(ErrorCode.INVALID_ARGUMENT, "the body must be a JSON object") from None
     if not isinstance(body, dict):
-        raise CommandError("03", "the body must be a JSON object")
+        raise CommandError(ErrorCode.INVALID_ARGUMENT, "the body must be a JSON object")
     return body
 
 

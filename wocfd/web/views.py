@@ -13,6 +13,7 @@ import numpy as np
 
 from .. import geometry
 from ..calibration.machine import FINAL_STATES, TRANSITIONS, CalEvent, CalState
+from ..errors import ErrorCode
 from ..server import Status, pose_tuple
 
 #: error events: drawn below the main path in the diagram
@@ -27,7 +28,7 @@ def status_doc(status: Status, *, robot_error: str, camera_error: str, web_actio
     elif status.state == "DONE":
         machine_state = CalState.DONE.value
     elif status.state == "ERROR":
-        machine_state = (CalState.ABORTED if status.code == "12" else CalState.FAILED).value
+        machine_state = (CalState.ABORTED if status.code == ErrorCode.ABORTED else CalState.FAILED).value
     else:
         machine_state = CalState.IDLE.value
     return {"state": status.state, "verb": status.verb, "work_object": status.wobj or None,

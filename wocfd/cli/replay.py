@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import sys
 
-from .replay import replay_run
+from ..replay import replay_run
 
 
 def register(subparsers) -> None:
