@@ -22,14 +22,14 @@ from typing import Protocol
 
 import numpy as np
 
-from . import PROTOCOL_VERSION, __version__, geometry
+from . import PROTOCOL_VERSION, __version__, conventions, geometry
 from .errors import CommandError, StoreError
 
 log = logging.getLogger(__name__)
 
 MAX_LINE = 256
 TERMINATOR_BYTES = b"\r\n\0"
-VERBS = ("PING", "STATUS", "CAL", "CALW", "RESULT", "POSE", "VERIFY", "ABORT", "HELP")
+VERBS = ("PING", "STATUS", "CAL", "CALW", "RESULT", "POSE", "VERIFY", "ABORT", "HELP", "FRAME")
 
 #: the fixed error codes (docs/protocol.md)
 CODES = {
@@ -217,6 +217,11 @@ def result_fields(base_T_wobj: np.ndarray) -> list[str]:
     R = Rz(yaw) Ry(pitch) Rx(roll) as in the config file."""
     xyz, rpy = geometry.pose_to_xyz_rpy_deg(base_T_wobj)
     return [fixed(v, 3) for v in xyz] + [fixed(v, 4) for v in rpy]
+
+
+def frame_reply(wobj: int, convention: conventions.Convention, base_T_wobj: np.ndarray) -> str:
+    """``OK,FRAME,<wobj>,<numbers>`` in ``convention`` (:mod:`wocfd.conventions`)."""
+    return ok("FRAME", wobj, *conventions.format_pose(convention, base_T_wobj))
 
 
 # --- what the processor needs from the daemon -----------------------------------------------
@@ -407,6 +412,18 @@ class CommandProcessor:
         if stored is None:
             raise CommandError("06", f"no result for work object {wobj}")
         return pose_tuple(stored.base_T_wobj)
+
+    async def _do_frame(self, request: Request) -> str:
+        self._arity(request, 2, 2)
+        wobj = parse_wobj(request.args[0], self.backend.work_object_ids())
+        try:
+            convention = conventions.parse_convention(request.args[1])
+        except ValueError as err:
+            raise CommandError("03", str(err)) from err
+        stored = self.backend.current_result(wobj)
+        if stored is None:
+            raise CommandError("06", f"no result for work object {wobj}")
+        return frame_reply(wobj, convention, stored.base_T_wobj)
 
 
 # --- the listener ----------------------------------------------------------------------------
