@@ -357,6 +357,12 @@ class DeviceWorker:
         self.job = None
         if code in ("08",) and self.camera is not None:
             close_quietly(self.camera)  # a camera that failed once is opened afresh
+        finished = getattr(self.robot, "run_finished", None)
+        if finished is not None:  # a robot whose own program moves is told the run ended
+            try:
+                finished(job.wobj, code, message)
+            except Exception as err:
+                log.error("telling the robot the run ended: %s", err)
         self.send("finished", {"run_id": job.run_id, "code": code, "message": message,
                                **outcome.get("verify", {})})
 
