@@ -28,7 +28,7 @@ from wocfd import conventions
 from wocfd.clock import Clock
 from wocfd.conventions import Convention
 from wocfd.errors import (ConnectionLostError, DriverOperationError, DriverTimeoutError,
-                          ProtocolError, RobotFaultError)
+                          ProtocolError, RobotFaultError, UnreachableError)
 from wocfd.plugins import Robot, RobotFault, RobotState
 from wocfd.safety import MotionSpeed, SafetyLimits
 from wocfd.server import LineSplitter, Rejected
@@ -67,6 +67,7 @@ class _Session:
     sent_move: int = 0                # number of the last MOVE sent (0: none yet)
     in_motion: bool = False           # a MOVE was sent and not yet reported as done
     fault: str = ""                   # the program reported FAULT
+    refused: int = 0                  # number of the last MOVE the program could not reach
     closed: bool = False
 
 
@@ -218,6 +219,10 @@ class ProgramRobot(Robot):
             # 2. the program moves and reports the pose it reached
             self._wait_for(lambda: not s.in_motion or s.closed or s.fault,
                            self.move_timeout_s, s, f"to report the end of move {move.number}")
+            if s.refused == move.number:
+                s.refused = 0
+                raise UnreachableError(f"the robot program cannot reach move {move.number} "
+                                       f"{np.round(base_T_flange[:3, 3], 1).tolist()} mm")
 
     def _wait_for(self, done, timeout_s: float, s: _Session, what: str) -> None:
         """Wait (holding the condition) until ``done()``; raise when the session failed."""
@@ -323,7 +328,9 @@ class ProgramRobot(Robot):
                     if s.closed:
                         return
                     s.sock.sendall(reply.encode("ascii") + self.terminator)
-                    timeout = self.move_timeout_s if moving else self.request_timeout_s
+                    # after a MOVE the waiting move times out first (and drops the session)
+                    timeout = (self.move_timeout_s + self.request_timeout_s if moving
+                               else self.request_timeout_s)
                     deadline = time.monotonic() + timeout
         except OSError as err:
             self._drop(s, str(err))
@@ -342,8 +349,8 @@ class ProgramRobot(Robot):
         try:
             if verb == "HELLO":
                 return self._hello(s, tokens[1:]), False
-            if verb == "NEXT":
-                return self._next(s, tokens[1:])
+            if verb in ("NEXT", "REFUSE"):
+                return self._next(s, tokens[1:], verb)
             if verb == "FAULT":
                 with self._cv:
                     s.fault = " ".join(tokens[1:])[:60] or "unspecified"
@@ -351,13 +358,13 @@ class ProgramRobot(Robot):
                 log.error("robot program %s reports a fault: %s", s.peer, s.fault)
                 return "OK,FAULT", False
             raise _Refused(verb if verb.isalnum() and len(verb) <= 8 else "?", "01",
-                           "unknown request; HELLO, NEXT or FAULT")
+                           "unknown request; HELLO, NEXT, REFUSE or FAULT")
         except _Refused as refusal:
             log.warning("robot program %s: refused %r: %s", s.peer, text[:64], refusal.text)
             return self._refusal(s, refusal), False
 
     def _refusal(self, s: _Session, r: _Refused) -> str:
-        if s.convention is Convention.UR and r.verb == "NEXT":
+        if s.convention is Convention.UR and r.verb in ("NEXT", "REFUSE"):
             return _ur_tuple("ER", r.code)
         return ",".join(["ER", r.verb, r.code, r.text.replace(",", ";")])[:MAX_REPLY]
 
@@ -375,25 +382,32 @@ class ProgramRobot(Robot):
         log.info("robot program %s speaks %s", s.peer, convention.value)
         return f"OK,HELLO,{convention.value}"
 
-    def _next(self, s: _Session, args: list[str]) -> tuple[str, bool]:
+    def _next(self, s: _Session, args: list[str], verb: str) -> tuple[str, bool]:
+        """``NEXT,<n>,<pose>``: move n done (0: none yet), here is the flange; ``REFUSE`` the
+        same, but move n was out of the robot's reach and not run."""
         conv = s.convention
         if conv is None:
-            raise _Refused("NEXT", "05", "send HELLO,<convention> first")
+            raise _Refused(verb, "05", "send HELLO,<convention> first")
         count = conventions.COUNTS[conv]
         if len(args) != 1 + count:
-            raise _Refused("NEXT", "02", f"takes n and {count} numbers: "
-                                        f"{' '.join(conventions.FIELDS[conv])}")
+            raise _Refused(verb, "02", f"takes n and {count} numbers: "
+                                       f"{' '.join(conventions.FIELDS[conv])}")
         if not args[0].isdigit() or not all(_NUMBER.fullmatch(a) for a in args[1:]):
-            raise _Refused("NEXT", "03", "fields must be numbers")
+            raise _Refused(verb, "03", "fields must be numbers")
         number = int(args[0])
         try:
             pose = conventions.from_values(conv, [float(a) for a in args[1:]])
         except ValueError as err:
-            raise _Refused("NEXT", "03", str(err)) from err
+            raise _Refused(verb, "03", str(err)) from err
         with self._cv:
             if number != s.sent_move:
-                raise _Refused("NEXT", "03", f"expected the number of the last MOVE, "
+                raise _Refused(verb, "03", f"expected the number of the last MOVE, "
                                f"{s.sent_move}")
+            if verb == "REFUSE":
+                if not s.in_motion:
+                    raise _Refused(verb, "03", "no MOVE to refuse")
+                s.refused = number
+                log.info("robot program %s: move %d out of reach", s.peer, number)
             s.pose, s.stamp = pose, self.clock.now()
             self._last_pose, self._last_stamp = pose, s.stamp
             s.in_motion, s.waiting = False, True

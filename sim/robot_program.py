@@ -27,9 +27,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from wocfd import geometry
+from wocfd.errors import UnreachableError
 from wocfd.safety import MotionSpeed
 
 CONVENTIONS = ("UR", "ABB", "KUKA", "FANUC", "RPY")
+_T0 = time.monotonic()
 
 
 # --- the conventions, from docs/program.md -----------------------------------------------------
@@ -136,7 +138,7 @@ class Line:
 
     def _log(self, text: str) -> None:
         if self.transcript is not None:
-            self.transcript.append(text)
+            self.transcript.append(f"{time.monotonic() - _T0:8.3f} {text}")
 
     def close(self) -> None:
         self.sock.close()
@@ -162,7 +164,8 @@ def parse_next_reply(conv: str, reply: str) -> tuple[str, list[str]]:
 
 def run_program(world, conv: str, command: tuple[str, int], program: tuple[str, int],
                 wobj: int, *, time_scale: float = 1.0, transcript: list[str] | None = None,
-                vanish_after: int | None = None, cal_within_s: float = 30.0) -> Outcome:
+                vanish_after: int | None = None, cal_within_s: float = 30.0,
+                full: bool = False) -> Outcome:
     """Play the robot program once: a whole calibration of ``wobj``, then FRAME."""
     motion_port = Line(*program, transcript, "program")
     try:
@@ -172,37 +175,47 @@ def run_program(world, conv: str, command: tuple[str, int], program: tuple[str, 
         cmd = Line(*command, transcript, "command")
         try:
             deadline = time.monotonic() + cal_within_s
-            while True:   # the daemon says NOTREADY until it has seen this program connect
-                reply = cmd.ask(f"CAL,{wobj}")
-                if reply.startswith("OK") or not reply.startswith("ER,CAL,05") or \
-                        time.monotonic() > deadline:
-                    break
-                time.sleep(0.5)
-            if not reply.startswith("OK"):
-                return Outcome(False, f"CAL refused: {reply}")
+            started = False
             done = 0
             moves = 0
+            last_try = -math.inf
+            report = "NEXT"
             while True:
                 pose = world.reported_pose()
-                reply = motion_port.ask(",".join(["NEXT", str(done), *pose_to_text(conv, pose)]))
+                reply = motion_port.ask(",".join([report, str(done), *pose_to_text(conv, pose)]))
+                report = "NEXT"
                 kind, fields = parse_next_reply(conv, reply)
                 if kind == "WAIT":
+                    # wocfd has this program's pose now: start the run (once a second while
+                    # the daemon still says NOTREADY, as it does until it has seen the pose)
+                    if not started and time.monotonic() - last_try >= 1.0:
+                        last_try = time.monotonic()
+                        answer = cmd.ask(f"CAL,{wobj}" + (",FULL" if full else ""))
+                        started = answer.startswith("OK")
+                        if not started and (not answer.startswith("ER,CAL,05") or
+                                            time.monotonic() > deadline):
+                            return Outcome(False, f"CAL refused: {answer}")
                     continue
                 if kind == "DONE":
                     break
                 if kind in ("FAIL", "ER"):
                     return Outcome(False, reply, moves)
                 if vanish_after is not None and moves >= vanish_after:
-                    return Outcome(False, "vanished", moves)   # the program stops asking
+                    time.sleep(30.0)       # the program stops asking, the socket stays open
+                    return Outcome(False, "vanished", moves)
                 number, v, w, *target_text = fields
                 scale = (1000.0, 1.0) if conv == "UR" else (1.0, math.pi / 180.0)
                 speed = MotionSpeed(float(v) * scale[0], float(w) * scale[1])
                 target = text_to_pose(conv, [float(t) for t in target_text])
-                motion = world.plan_move(target, speed)
+                done = int(float(number))
+                try:
+                    motion = world.plan_move(target, speed)
+                except UnreachableError:
+                    report = "REFUSE"      # not run: the robot stays where it is
+                    continue
                 time.sleep(motion.duration_s / time_scale)
                 world.arrive(motion)
                 time.sleep(motion.settle_s / time_scale)
-                done = int(float(number))
                 moves += 1
             reply = cmd.ask(f"FRAME,{wobj},{conv}")
             if not reply.startswith("OK,FRAME"):
@@ -219,23 +232,35 @@ def _address(text: str) -> tuple[str, int]:
     return host or "127.0.0.1", int(port)
 
 
+def _conventions(text: str) -> list[str]:
+    names = [n.strip().upper() for n in text.split(",") if n.strip()]
+    bad = [n for n in names if n not in CONVENTIONS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"conventions are {', '.join(CONVENTIONS)}")
+    return names
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m wocfd.sim.robot_program",
                                 description=__doc__.split("\n\n")[0])
-    p.add_argument("--convention", choices=CONVENTIONS, default="ABB")
+    p.add_argument("--convention", type=_conventions, default=["ABB"],
+                   help="UR, ABB, KUKA, FANUC or RPY; a comma-separated list runs one whole "
+                        "calibration per convention, one after the other (default ABB)")
     p.add_argument("--scene", help="scene file (default: the bundled default scene)")
     p.add_argument("--command", type=_address, default=("127.0.0.1", 5020),
                    help="wocfd's command port HOST:PORT")
     p.add_argument("--program", type=_address, default=("127.0.0.1", 5021),
                    help="the robot-program port HOST:PORT (robot.port in the config)")
     p.add_argument("--wobj", type=int, default=1)
+    p.add_argument("--full", action="store_true",
+                   help="CAL,<wobj>,FULL: recalibrate the camera in every run")
     p.add_argument("--stream-host", default="127.0.0.1")
     p.add_argument("--stream-port", type=int, default=8080)
     p.add_argument("--time-scale", type=float, default=1.0,
                    help="robot seconds per wall second while moving")
     p.add_argument("--transcript", help="write every line exchanged to this file")
     p.add_argument("--vanish-after", type=int, help="stop asking after this many moves")
-    p.add_argument("--json", action="store_true", help="print the outcome as JSON")
+    p.add_argument("--json", action="store_true", help="print each outcome as a JSON line")
     args = p.parse_args(argv)
 
     from .scene import default_scene, load_scene
@@ -247,27 +272,34 @@ def main(argv: list[str] | None = None) -> int:
     stream = start_stream(world, host=args.stream_host, port=args.stream_port)
     print(f"robot-program: camera stream {stream.url}", flush=True)
     transcript: list[str] = []
+    failed = False
     try:
-        outcome = run_program(world, args.convention, args.command, args.program, args.wobj,
-                              time_scale=args.time_scale, transcript=transcript,
-                              vanish_after=args.vanish_after)
+        for conv in args.convention:
+            outcome = run_program(world, conv, args.command, args.program, args.wobj,
+                                  time_scale=args.time_scale, transcript=transcript,
+                                  vanish_after=args.vanish_after, full=args.full)
+            _print_outcome(world, conv, outcome, args.json)
+            failed = failed or not outcome.ok
     finally:
         stream.close()
         if args.transcript:
             with open(args.transcript, "w", encoding="ascii") as f:
                 f.write("\n".join(transcript) + "\n")
+    return 1 if failed else 0
+
+
+def _print_outcome(world, conv: str, outcome: Outcome, as_json: bool) -> None:
     report = {"ok": outcome.ok, "message": outcome.message, "moves": outcome.moves,
-              "convention": args.convention, "frame": outcome.frame}
+              "convention": conv, "frame": outcome.frame}
     if outcome.ok:
-        estimate = text_to_pose(args.convention, outcome.frame)
-        err_mm, err_rad = geometry.frame_error(estimate, world.truth().base_T_wobj)
+        estimate = text_to_pose(conv, outcome.frame)
+        err_mm, err_rad = geometry.frame_error(estimate, world.truth.base_T_wobj)
         report.update(error_mm=err_mm, error_deg=math.degrees(err_rad))
-    print(json.dumps(report) if args.json else
-          f"robot-program: {outcome.message}, {outcome.moves} moves" +
+    print(json.dumps(report) if as_json else
+          f"robot-program: {conv}: {outcome.message}, {outcome.moves} moves" +
           (f", frame {' '.join(f'{v:g}' for v in outcome.frame)}, error "
            f"{report['error_mm']:.4f} mm {report['error_deg']:.4f} deg" if outcome.ok else ""),
           flush=True)
-    return 0 if outcome.ok else 1
 
 
 if __name__ == "__main__":
