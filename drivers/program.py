@@ -392,9 +392,12 @@ class ProgramRobot(Robot):
         if len(args) != 1 + count:
             raise _Refused(verb, "02", f"takes n and {count} numbers: "
                                        f"{' '.join(conventions.FIELDS[conv])}")
-        if not args[0].isdigit() or not all(_NUMBER.fullmatch(a) for a in args[1:]):
+        if not all(_NUMBER.fullmatch(a) for a in args):
             raise _Refused(verb, "03", "fields must be numbers")
-        number = int(args[0])
+        number = float(args[0])     # a robot language may print 3 as 3.0 (URScript)
+        if number != int(number) or number < 0:
+            raise _Refused(verb, "03", "the move number must be a whole number")
+        number = int(number)
         try:
             pose = conventions.from_values(conv, [float(a) for a in args[1:]])
         except ValueError as err:

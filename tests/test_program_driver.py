@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from urscript import socket_read_ascii_float
 from wocfd import geometry
 from wocfd.conventions import Convention, format_pose, from_values
 from wocfd.drivers.program import ProgramRobot
@@ -148,14 +149,16 @@ def test_ur_programs_get_tuples_in_metres(robot, program):
         reply = ""
         while not reply.startswith("(1,"):
             reply = p.next()
+        r, rest = socket_read_ascii_float(reply.encode() + b"\n", 10)   # as URScript reads it
+        assert r[0] == 10 and r[1:5] == [1.0, 1.0, 0.25, 1.047] and not rest.strip()
         fields = reply.strip("()").split(",")
-        assert fields[:4] == ["1", "1", "0.250", "1.047"]
         p.pose = from_values(Convention.UR, [float(f) for f in fields[4:]])
         p.done = 1
         p.next()
         mover.join(5.0)
         assert result["error"] is None
         assert p.ask("NEXT,7,1,2,3,0,0,0") == "(4,3,0,0,0,0,0,0,0,0)"   # wrong move number
+        assert p.ask("NEXT,1.0,p[0.45,0,0.395,3.14159,0,0]").startswith("(0,")   # 1.0 is 1
     finally:
         p.close()
 
