@@ -28,7 +28,7 @@ from wocfd import conventions
 from wocfd.clock import Clock
 from wocfd.conventions import Convention
 from wocfd.errors import (ConnectionLostError, DriverOperationError, DriverTimeoutError,
-                          ProtocolError, RobotFaultError, UnreachableError)
+                          ErrorCode, ProtocolError, RobotFaultError, UnreachableError)
 from wocfd.plugins import Robot, RobotFault, RobotState
 from wocfd.safety import MotionSpeed, SafetyLimits
 from wocfd.server import LineSplitter, Rejected
@@ -49,7 +49,7 @@ _SEPARATORS = re.compile(r"[,\s\[\]()]+")
 class _Refused(Exception):
     """A request the plugin answers with ``ER`` (and keeps the connection)."""
 
-    def __init__(self, verb: str, code: str, text: str):
+    def __init__(self, verb: str, code: ErrorCode, text: str):
         self.verb, self.code, self.text = verb, code, text
         super().__init__(f"{verb}: {code} {text}")
 
@@ -339,7 +339,7 @@ class ProgramRobot(Robot):
         """One request -> (reply line, whether it handed out a move)."""
         if isinstance(item, Rejected):
             log.warning("robot program %s: rejected input (%s)", s.peer, item.reason)
-            return self._refusal(s, _Refused("?", "11", item.reason)), False
+            return self._refusal(s, _Refused("?", ErrorCode.BAD_LINE, item.reason)), False
         text = item.decode("ascii")
         tokens = [t for t in _SEPARATORS.split(text.strip()) if t]
         # URScript prints a pose as p[x, y, z, rx, ry, rz]: its "p" is not a field
@@ -357,7 +357,8 @@ class ProgramRobot(Robot):
                     self._cv.notify_all()
                 log.error("robot program %s reports a fault: %s", s.peer, s.fault)
                 return "OK,FAULT", False
-            raise _Refused(verb if verb.isalnum() and len(verb) <= 8 else "?", "01",
+            raise _Refused(verb if verb.isalnum() and len(verb) <= 8 else "?",
+                           ErrorCode.UNKNOWN_COMMAND,
                            "unknown request; HELLO, NEXT, REFUSE or FAULT")
         except _Refused as refusal:
             log.warning("robot program %s: refused %r: %s", s.peer, text[:64], refusal.text)
@@ -370,11 +371,11 @@ class ProgramRobot(Robot):
 
     def _hello(self, s: _Session, args: list[str]) -> str:
         if len(args) != 1:
-            raise _Refused("HELLO", "02", "HELLO,<convention>")
+            raise _Refused("HELLO", ErrorCode.WRONG_ARGUMENT_COUNT, "HELLO,<convention>")
         try:
             convention = conventions.parse_convention(args[0])
         except ValueError as err:
-            raise _Refused("HELLO", "03", str(err)) from err
+            raise _Refused("HELLO", ErrorCode.INVALID_ARGUMENT, str(err)) from err
         with self._cv:
             s.convention = convention
             s.sent_move, s.in_motion, s.fault = 0, False, ""
@@ -387,28 +388,29 @@ class ProgramRobot(Robot):
         same, but move n was out of the robot's reach and not run."""
         conv = s.convention
         if conv is None:
-            raise _Refused(verb, "05", "send HELLO,<convention> first")
+            raise _Refused(verb, ErrorCode.NOT_READY, "send HELLO,<convention> first")
         count = conventions.COUNTS[conv]
         if len(args) != 1 + count:
-            raise _Refused(verb, "02", f"takes n and {count} numbers: "
-                                       f"{' '.join(conventions.FIELDS[conv])}")
+            raise _Refused(verb, ErrorCode.WRONG_ARGUMENT_COUNT,
+                           f"takes n and {count} numbers: {' '.join(conventions.FIELDS[conv])}")
         if not all(_NUMBER.fullmatch(a) for a in args):
-            raise _Refused(verb, "03", "fields must be numbers")
+            raise _Refused(verb, ErrorCode.INVALID_ARGUMENT, "fields must be numbers")
         number = float(args[0])     # a robot language may print 3 as 3.0 (URScript)
         if number != int(number) or number < 0:
-            raise _Refused(verb, "03", "the move number must be a whole number")
+            raise _Refused(verb, ErrorCode.INVALID_ARGUMENT,
+                           "the move number must be a whole number")
         number = int(number)
         try:
             pose = conventions.from_values(conv, [float(a) for a in args[1:]])
         except ValueError as err:
-            raise _Refused(verb, "03", str(err)) from err
+            raise _Refused(verb, ErrorCode.INVALID_ARGUMENT, str(err)) from err
         with self._cv:
             if number != s.sent_move:
-                raise _Refused(verb, "03", f"expected the number of the last MOVE, "
-                               f"{s.sent_move}")
+                raise _Refused(verb, ErrorCode.INVALID_ARGUMENT,
+                               f"expected the number of the last MOVE, {s.sent_move}")
             if verb == "REFUSE":
                 if not s.in_motion:
-                    raise _Refused(verb, "03", "no MOVE to refuse")
+                    raise _Refused(verb, ErrorCode.INVALID_ARGUMENT, "no MOVE to refuse")
                 s.refused = number
                 log.info("robot program %s: move %d out of reach", s.peer, number)
             s.pose, s.stamp = pose, self.clock.now()

@@ -38,7 +38,7 @@ class EmulatorEntry:
 
 #: kind -> emulator; ``start(world, host, port, options) -> handle with close()``
 EMULATORS: dict[str, EmulatorEntry] = {
-    "ur": EmulatorEntry("wocfd.sim.ur_emulator:start", None,
+    "ur": EmulatorEntry("wocfd.sim.ur.servers:start", None,
                         "UR controller for ur_rtde (RTDE 30004, dashboard 29999, script 30003)"),
     "modbus": EmulatorEntry("wocfd.sim.modbus_emulator:start", 1502,
                             "Modbus/TCP controller by the docs/modbus.md register map"),
@@ -99,14 +99,6 @@ def _loopback(host: str) -> str:
         raise ConfigError("sim-cell", "--host", f"the sim cell listens on loopback only "
                           f"(127.0.0.N), not {host!r}")
     return host
-
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "sim-cell", help="run a simulated cell (controller emulator + camera stream) on loopback",
-        description=__doc__.split("\n\n")[0])
-    add_arguments(p)
-    p.set_defaults(func=run)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
