@@ -25,6 +25,7 @@ from . import geometry
 from .calibration.model import FRAME_ROLES, CalibrationParams, DesignatedPoint, WorkObjectSpec
 from .clock import Clock
 from .errors import ConfigError, WocfdError
+from .faces import OpcUaConfig, PlcConfig
 from .plugins import (CAMERA_GROUP, INJECTED_ARGUMENTS, ROBOT_GROUP, Camera, Robot,
                       create_plugin, load_plugin)
 from .safety import SafetyLimits
@@ -121,6 +122,9 @@ class Config:
     audit: AuditConfig = field(default_factory=AuditConfig)
     state_dir: Path = Path(DEFAULT_STATE_DIR)
     log_level: str = "info"
+    #: the faces beside the command port (wocfd.faces); None = off
+    plc: PlcConfig | None = None
+    opcua: OpcUaConfig | None = None
 
     def build_robot(self, clock: Clock | None = None) -> Robot:
         """The configured robot plugin (not connected), with the safety limits injected.
@@ -154,7 +158,7 @@ class Config:
 # --- loading ---------------------------------------------------------------------------------
 
 _TOP_KEYS = ("robot", "camera", "work_objects", "calibration", "safety", "server", "verify",
-             "audit", "state_dir", "log_level")
+             "audit", "state_dir", "log_level", "plc", "opcua")
 
 
 def load_config(path: str | Path) -> Config:
@@ -224,6 +228,9 @@ def _parse(mapping: Any, source: str, errors: list[ConfigError]) -> Config | Non
     for key, cls in (("calibration", CalibrationParams), ("safety", SafetyLimits),
                      ("server", ServerConfig), ("verify", VerifyConfig), ("audit", AuditConfig)):
         sections[key] = _dataclass(cls, mapping.get(key), source, key, errors)
+    for key, cls in (("plc", PlcConfig), ("opcua", OpcUaConfig)):  # off unless present
+        if mapping.get(key) is not None:
+            sections[key] = _dataclass(cls, mapping[key], source, key, errors)
     state_dir = _checked(mapping.get("state_dir", DEFAULT_STATE_DIR), str, source, "state_dir",
                          errors)
     if isinstance(state_dir, str) and not Path(state_dir).is_absolute():

@@ -26,6 +26,7 @@ from multiprocessing.connection import Connection
 from . import __version__
 from .config import Config, check_config, load_config
 from .errors import CommandError, ConfigError
+from .faces import Face, start_faces, stop_faces
 from .server import CODES, CommandProcessor, CommandServer, JobView, Status
 from .store import Store, StoredResult, camera_identity
 
@@ -195,6 +196,7 @@ class Daemon:
         self._stop_reason = ""
         self._status_text = ""
         self.server: CommandServer | None = None
+        self.faces: list[Face] = []
         self.exit_code = 0
 
     @property
@@ -228,6 +230,11 @@ class Daemon:
 
     def current_result(self, wobj: int) -> StoredResult | None:
         return self.store.current(wobj)
+
+    @property
+    def last_job(self) -> Job | None:
+        """The last finished run (for the faces: its code, VERIFY's drift and verdict)."""
+        return self._last
 
     def start_job(self, verb: str, wobj: int, *, full: bool) -> Job:
         if self._stopping:
@@ -466,6 +473,7 @@ class Daemon:
             host, port = self.server.address
             log.info("wocfd %s listening on %s:%d (state in %s)", __version__, host, port,
                      self.config.state_dir)
+            self.faces = await start_faces(self)
             tasks.append(asyncio.create_task(self._supervise(), name="worker"))
             interval = watchdog_interval_s()
             if interval:
@@ -499,6 +507,7 @@ class Daemon:
                           job.verb, job.wobj, STOP_TIMEOUT_S)
                 self.exit_code = 1
         await asyncio.sleep(0.2)  # let waiting CALW clients write their replies
+        await stop_faces(self.faces)
         if self.server is not None:
             await self.server.close()
         if self.worker is not None:

@@ -40,6 +40,13 @@ def register(subparsers) -> None:
     serve.add_argument("--state-dir", metavar="DIR",
                        help="state directory (overrides the config; --sim: default a "
                             "temporary directory removed at exit)")
+    serve.add_argument("--modbus-port", type=int, metavar="N",
+                       help="serve the Modbus/TCP face for PLCs on port N (docs/plc.md; "
+                            "overrides plc.port, turns the face on; 0 = any free port)")
+    serve.add_argument("--opcua-port", type=int, metavar="N",
+                       help="serve the OPC UA face on port N (docs/opcua.md; overrides "
+                            "opcua.port, turns the face on; with --sim the user sim/sim may "
+                            "call methods)")
     serve.set_defaults(func=run_serve)
 
     check = subparsers.add_parser(
@@ -106,6 +113,20 @@ def sim_config(scene_path: str | None, state_dir: Path) -> Config:
                   camera=dict(block), work_objects={spec.id: spec}, state_dir=state_dir)
 
 
+def face_overrides(cfg: Config, args: argparse.Namespace) -> Config:
+    """``--modbus-port`` and ``--opcua-port``: the face on, on that port."""
+    from .faces import OpcUaConfig, PlcConfig
+    if getattr(args, "modbus_port", None) is not None:
+        cfg = cfg.replace(plc=dataclasses.replace(cfg.plc or PlcConfig(), port=args.modbus_port))
+    if getattr(args, "opcua_port", None) is not None:
+        opcua = dataclasses.replace(cfg.opcua or OpcUaConfig(), port=args.opcua_port)
+        if args.sim and not opcua.users:
+            from .faces import SIM_OPCUA_USERS
+            opcua = dataclasses.replace(opcua, users=dict(SIM_OPCUA_USERS))
+        cfg = cfg.replace(opcua=opcua)
+    return cfg
+
+
 def run_serve(args: argparse.Namespace) -> int:
     # A reload asked for while starting must not kill the daemon (SIGHUP's default action);
     # the event loop installs the real handler once it runs.
@@ -141,7 +162,7 @@ def run_serve(args: argparse.Namespace) -> int:
                 port=args.port if args.port is not None else cfg.server.port)
             if args.state_dir:
                 cfg = cfg.replace(state_dir=Path(args.state_dir).resolve())
-            return cfg.replace(server=server)
+            return face_overrides(cfg.replace(server=server), args)
 
         try:
             config = overrides(config)
