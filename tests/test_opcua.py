@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import asyncio
 import re
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -190,6 +193,20 @@ def test_calibrate_verify_and_abort_through_methods_and_watch_the_states(cell):
     assert abs(created.timestamp() - time.time()) < 300
     assert verdict == "PASS" and 0.0 <= drift[0] < 0.5 and 0.0 <= drift[1] < 0.1
     assert daemon.ask("STATUS") == "OK,STATUS,ERROR,CAL,1,12"
+
+
+def test_the_example_client_calibrates_and_prints_the_frame(cell):
+    daemon, url = cell
+    script = Path(__file__).resolve().parents[1] / "examples" / "opcua_calibrate.py"
+    run = subprocess.run([sys.executable, str(script), url, "--user", "sim", "--password",
+                          "sim"], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "state: SingleExecution" in run.stdout and "frame base_T_wobj: x " in run.stdout
+    xyz = [float(v) for v in daemon.ask("RESULT,1").split(",")[3:6]]
+    assert f"x {xyz[0]:.3f} y {xyz[1]:.3f} z {xyz[2]:.3f} mm" in run.stdout
+    bad = subprocess.run([sys.executable, str(script), url, "--user", "sim", "--password",
+                          "sim", "--wobj", "7"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 1 and "03,no work object 7" in bad.stderr
 
 
 def config_mapping(tmp_path, **changes) -> dict:
