@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import re
+import signal
 import socket
 import struct
 import time
@@ -316,6 +317,16 @@ def test_not_ready_allowlist_and_unit_id_from_the_config_file(tmp_path):
             except ConnectionResetError:
                 pass
         assert "refused Modbus client 127.0.0.2" in daemon.log
+        # the face's section is read at start: a reload keeps it and says so
+        mapping = yaml.safe_load(path.read_text())
+        path.write_text(yaml.safe_dump(dict(mapping, plc={"port": 0, "unit": 5})))
+        daemon.signal(signal.SIGHUP)
+        deadline = time.monotonic() + 20
+        while "reloaded" not in daemon.log:
+            assert time.monotonic() < deadline, daemon.log[-2000:]
+            time.sleep(0.05)
+        assert "plc changed; that takes a restart, keeping plc (as started)" in daemon.log
+        assert Plc(port, unit=3).read()[VERSION] == 1
     finally:
         assert daemon.stop() == 0
 

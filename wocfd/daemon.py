@@ -416,9 +416,11 @@ class Daemon:
                 kept.append(f"server.bind/port ({old.server.bind}:{old.server.port})")
             if new.state_dir != old.state_dir:
                 kept.append(f"state_dir ({old.state_dir})")
+            kept += [f"{face} (as started)" for face in ("plc", "opcua")
+                     if getattr(new, face) != getattr(old, face)]
             new = new.replace(server=dataclasses.replace(new.server, bind=old.server.bind,
                                                          port=old.server.port),
-                              state_dir=old.state_dir)
+                              state_dir=old.state_dir, plc=old.plc, opcua=old.opcua)
             if kept:
                 log.warning("reload: %s changed; that takes a restart, keeping %s",
                             ", ".join(k.split(" ")[0] for k in kept), ", ".join(kept))
