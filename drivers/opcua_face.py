@@ -30,7 +30,7 @@ from asyncua.crypto.permission_rules import USER_TYPES, PermissionRuleset, User,
 from asyncua.server.user_managers import UserManager
 
 from wocfd import geometry
-from wocfd.errors import CommandError, StoreError
+from wocfd.errors import CommandError, ErrorCode, StoreError
 from wocfd.faces import Face, FaceBackend, OpcUaConfig, check_password
 
 log = logging.getLogger(__name__)
@@ -44,13 +44,11 @@ STATE_NAMES = {PREOPERATIONAL: "Preoperational", ERROR: "Error", OPERATIONAL: "O
                READY: "Ready", SINGLE_EXECUTION: "SingleExecution", 0: ""}
 
 #: wocfd's two-digit error codes -> the OPC UA status code a failed method call returns
-STATUS_OF_CODE = {"01": ua.StatusCodes.BadInvalidArgument,
-                  "02": ua.StatusCodes.BadInvalidArgument,
-                  "03": ua.StatusCodes.BadInvalidArgument,
-                  "04": ua.StatusCodes.BadInvalidState,
-                  "05": ua.StatusCodes.BadResourceUnavailable,
-                  "06": ua.StatusCodes.BadNoData,
-                  "13": ua.StatusCodes.BadConfigurationError}
+STATUS_OF_CODE = {ErrorCode.INVALID_ARGUMENT: ua.StatusCodes.BadInvalidArgument,
+                  ErrorCode.BUSY: ua.StatusCodes.BadInvalidState,
+                  ErrorCode.NOT_READY: ua.StatusCodes.BadResourceUnavailable,
+                  ErrorCode.NO_RESULT: ua.StatusCodes.BadNoData,
+                  ErrorCode.STORE_UNREADABLE: ua.StatusCodes.BadConfigurationError}
 
 
 def vision_states(state: str, was_ready: bool) -> tuple[int, int]:
@@ -328,7 +326,7 @@ class OpcUaFace(Face):
             wobj = int(wobj_variant.Value if isinstance(wobj_variant, ua.Variant)
                        else wobj_variant)
             if wobj not in self.backend.work_object_ids():
-                raise CommandError("03", f"no work object {wobj}")
+                raise CommandError(ErrorCode.INVALID_ARGUMENT, f"no work object {wobj}")
             job = self.backend.start_job(verb, wobj, full=full)
         except CommandError as err:
             return await self._refused(verb, err.code, err.text)
@@ -340,7 +338,7 @@ class OpcUaFace(Face):
         await self._update()
         return [ua.Variant(getattr(job, "run_id", ""), ua.VariantType.String)]
 
-    async def _refused(self, verb: str, code: str, text: str):
+    async def _refused(self, verb: str, code: ErrorCode, text: str):
         log.warning("OPC UA: %s refused: %s %s", verb, code, text)
         await self._set("LastError", f"{code},{text}", ua.VariantType.String)
         return ua.StatusCode(STATUS_OF_CODE.get(code, ua.StatusCodes.BadInternalError))

@@ -31,7 +31,7 @@ from pymodbus.server.requesthandler import ServerRequestHandler
 from pymodbus.simulator import DataType, SimData, SimDevice
 
 from wocfd import geometry
-from wocfd.errors import CommandError, StoreError
+from wocfd.errors import CommandError, ErrorCode, StoreError
 from wocfd.faces import Face, FaceBackend, PlcConfig
 from wocfd.server import parse_wobj, peer_allowed
 from wocfd.store import atomic_write, make_dirs
@@ -253,7 +253,7 @@ class ModbusFace(Face):
             code = int(err.code)
             log.error("Modbus request %d: %s", seq, err)
         except Exception:
-            code = 99
+            code = int(ErrorCode.INTERNAL)
             log.exception("Modbus request %d: internal error", seq)
         self.image[ACK_SEQ] = seq
         self.image[ACK_CODE] = code
@@ -261,12 +261,12 @@ class ModbusFace(Face):
 
     def _execute(self, seq: int) -> None:
         if self.image[CMD_SESSION] != self.session:
-            raise CommandError("03", f"session {self.image[CMD_SESSION]} is not this "
+            raise CommandError(ErrorCode.INVALID_ARGUMENT, f"session {self.image[CMD_SESSION]} is not this "
                                f"daemon's ({self.session}); read SESSION")
         try:
             request = Request(self.image[CMD_CODE])
         except ValueError:
-            raise CommandError("01", f"unknown command code {self.image[CMD_CODE]}") from None
+            raise CommandError(ErrorCode.UNKNOWN_COMMAND, f"unknown command code {self.image[CMD_CODE]}") from None
         if request is Request.ABORT:
             log.info("Modbus request %d: ABORT", seq)
             self.backend.abort(f"Modbus ABORT (request {seq})")
@@ -347,7 +347,7 @@ class ModbusFace(Face):
         image[RES_WOBJ] = wobj
         image[FRAME_F:SIZE] = [0] * (SIZE - FRAME_F)
         if wobj == 0:
-            image[RES_STATUS] = 6
+            image[RES_STATUS] = int(ErrorCode.NO_RESULT)
             return
         try:
             parse_wobj(str(wobj), self.backend.work_object_ids())
@@ -360,7 +360,7 @@ class ModbusFace(Face):
             image[RES_STATUS] = int(err.code)
             return
         if stored is None:
-            image[RES_STATUS] = 6
+            image[RES_STATUS] = int(ErrorCode.NO_RESULT)
             return
         xyz, rpy = geometry.pose_to_xyz_rpy_deg(stored.base_T_wobj)
         details = stored.details or {}
