@@ -26,11 +26,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from asyncua import Client, ua  # noqa: E402
-from pyModbusTCP.client import ModbusClient  # noqa: E402
-from status_latency import calibrator, poller, summary  # noqa: E402
+from asyncua import Client, ua
+from pyModbusTCP.client import ModbusClient
+from status_latency import calibrator, poller, summary
 
-from tests.daemonproc import DaemonProcess  # noqa: E402
+from tests.daemonproc import DaemonProcess
 
 NAMESPACE = "urn:wocfd:opcua:machinevision"
 STATE, BUSY = 14, 1  # docs/plc.md

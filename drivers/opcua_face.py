@@ -6,8 +6,9 @@ object with a ``VisionStateMachine`` (Preoperational / Error / Operational, with
 mode's Ready / SingleExecution below Operational), methods to start a calibration or a
 verification of a work object and to abort, the daemon's own status, and one result object
 per configured work object (frame, uncertainty, residual, time; drift and verdict of the last
-VERIFY). A task copies the daemon's state into the variables every ``poll_s``; clients
-subscribe to them to see state changes.
+VERIFY). A loop copies the daemon's state into the variables every ``poll_s``; clients
+subscribe to them to see state changes. The server runs in a thread of its own (see
+:class:`OpcUaFace`).
 
 Anonymous sessions may browse, read and subscribe; only a user listed in ``opcua.users``
 (password checked against a PBKDF2 hash) may call methods. Methods go through the daemon's
@@ -19,11 +20,13 @@ and its text), nothing moves without a call.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import datetime as _dt
 import hashlib
 import logging
 import math
 import socket
+import threading
 
 from asyncua import Server, ua
 from asyncua.crypto.permission_rules import USER_TYPES, PermissionRuleset, User, UserRole
@@ -119,23 +122,36 @@ def _argument(name: str, type_id: int, description: str) -> ua.Argument:
 
 
 class OpcUaFace(Face):
-    """The OPC UA server face (config section ``opcua:``)."""
+    """The OPC UA server face (config section ``opcua:``).
+
+    asyncua's server runs in a thread of its own with its own event loop: building its address
+    space takes seconds of CPU and each request some, and neither may hold up the command
+    port. Everything that touches the daemon runs on the daemon's loop (:meth:`_on_daemon`):
+    the state snapshot, the store reads and the method calls.
+    """
 
     title = "OPC UA"
     poll_s = 0.1
+    start_timeout_s = 120.0
 
     def __init__(self, backend: FaceBackend, settings: OpcUaConfig):
         super().__init__(backend, settings)
         self.server: Server | None = None
         self._port = settings.port
+        self._wobjs: list[int] = []
         self._vars: dict[str, object] = {}     # name -> asyncua Node
-        self._values: dict[str, object] = {}   # name -> the last value written
+        self._values: dict[tuple, object] = {}  # (name, node) -> the last value written
         self._results: dict[int, dict[str, object]] = {}
+        # daemon-loop state
         self._verifications: dict[int, tuple[float, float, str, _dt.datetime]] = {}
         self._was_ready = False
         self._seen_job: object = _NOTHING   # the last_job the result objects show
         self._job = None                    # the run this face started
-        self._task: asyncio.Task | None = None
+        # threads
+        self._daemon_loop: asyncio.AbstractEventLoop | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._thread: threading.Thread | None = None
 
     @property
     def address(self) -> tuple[str, int]:
@@ -146,12 +162,49 @@ class OpcUaFace(Face):
         host = self.settings.bind
         return f"opc.tcp://{'[' + host + ']' if ':' in host else host}:{self._port}/wocfd/"
 
-    # lifecycle
+    # lifecycle (called on the daemon's loop)
     async def start(self) -> None:
         if self._port == 0:
             self._port = _free_port(self.settings.bind)
         if not log.isEnabledFor(logging.DEBUG):  # a line per connection and session otherwise
             logging.getLogger("asyncua").setLevel(logging.WARNING)
+        self._daemon_loop = asyncio.get_running_loop()
+        self._wobjs = sorted(self.backend.work_object_ids())
+        started: concurrent.futures.Future = concurrent.futures.Future()
+        self._thread = threading.Thread(target=self._run, args=(started,), name="opcua-face",
+                                        daemon=True)
+        self._thread.start()
+        try:
+            await asyncio.wait_for(asyncio.wrap_future(started), self.start_timeout_s)
+        except BaseException:
+            await self.close()
+            raise
+        log.info("OPC UA face: endpoint %s, %d user(s) may call methods", self.endpoint,
+                 len(self.settings.users))
+
+    async def close(self) -> None:
+        thread, self._thread = self._thread, None
+        if thread is None:
+            return
+        if self._loop is not None and self._stop is not None:
+            self._loop.call_soon_threadsafe(self._stop.set)
+        await asyncio.get_running_loop().run_in_executor(None, thread.join, 10.0)
+        if thread.is_alive():
+            log.error("OPC UA face: the server thread did not stop within 10 s")
+
+    # the server's thread
+    def _run(self, started: concurrent.futures.Future) -> None:
+        try:
+            asyncio.run(self._serve(started))
+        except Exception as err:  # report a start failure to the daemon's loop
+            if not started.done():
+                started.set_exception(err)
+            else:
+                log.exception("OPC UA face: the server thread failed")
+
+    async def _serve(self, started: concurrent.futures.Future) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
         server = Server(user_manager=_Users(self.settings.users))
         await server.init()
         server.set_endpoint(self.endpoint)
@@ -165,18 +218,33 @@ class OpcUaFace(Face):
         await self._update()
         await server.start()
         self.server = server
-        self._task = asyncio.create_task(self._poll(), name="opcua-face")
-        log.info("OPC UA face: endpoint %s, %d user(s) may call methods", self.endpoint,
-                 len(self.settings.users))
-
-    async def close(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            await asyncio.gather(self._task, return_exceptions=True)
-            self._task = None
-        if self.server is not None:
-            server, self.server = self.server, None
+        started.set_result(None)
+        try:
+            while not self._stop.is_set():
+                try:
+                    await asyncio.wait_for(self._stop.wait(), self.poll_s)
+                except asyncio.TimeoutError:
+                    pass
+                try:
+                    await self._update()
+                except Exception:  # a bug here must not end the face silently
+                    log.exception("OPC UA face: update failed")
+        finally:
+            self.server = None
             await server.stop()
+
+    async def _on_daemon(self, fn, *args):
+        """``fn(*args)`` run on the daemon's event loop; its result here."""
+        done: concurrent.futures.Future = concurrent.futures.Future()
+
+        def call():
+            try:
+                done.set_result(fn(*args))
+            except Exception as err:  # noqa: BLE001 - raised again in the caller's thread
+                done.set_exception(err)
+
+        self._daemon_loop.call_soon_threadsafe(call)
+        return await asyncio.wrap_future(done)
 
     # the address space
     async def _variable(self, parent, idx: int, name: str, value, vtype: ua.VariantType,
@@ -213,7 +281,7 @@ class OpcUaFace(Face):
             v[name] = await self._variable(status, idx, name, _ZERO[vtype], vtype, description)
         management = await system.add_object(idx, "ResultManagement")
         results = await management.add_folder(idx, "Results")
-        for wobj in sorted(self.backend.work_object_ids()):
+        for wobj in self._wobjs:
             node = await results.add_object(idx, f"WorkObject{wobj}")
             nodes = {}
             for name, vtype, description in _RESULT_VARIABLES:
@@ -222,16 +290,76 @@ class OpcUaFace(Face):
             nodes["WorkObject"] = await self._variable(node, idx, "WorkObject", wobj,
                                                        ua.VariantType.UInt16)
             self._results[wobj] = nodes
-        self._jobs_node = auto
 
     # keeping the variables current
-    async def _poll(self) -> None:
-        while True:
-            await asyncio.sleep(self.poll_s)
+    def _snapshot(self) -> tuple[dict, dict | None]:
+        """On the daemon's loop: the values of the state variables, and those of the result
+        objects when a run has ended since the last snapshot (else None)."""
+        backend = self.backend
+        status = backend.status()
+        if status.state != "NOTREADY":
+            self._was_ready = True
+        top, sub = vision_states(status.state, self._was_ready)
+        last = backend.last_job
+        shown = last if status.state != "BUSY" else None
+        if status.state == "BUSY":
+            mine = self._job is not None and not self._job.done.is_set()
+            job_id = getattr(self._job, "run_id", "") if mine else ""
+        else:
+            job_id = getattr(shown, "run_id", "") if shown is not None else ""
+        values = {
+            "state": ua.LocalizedText(STATE_NAMES[top]), "number": top,
+            "auto_state": ua.LocalizedText(STATE_NAMES[sub]), "auto_number": sub,
+            "State": status.state,
+            "Verb": status.verb or (shown.verb if shown else ""),
+            "WorkObject": status.wobj or (shown.wobj if shown else 0),
+            "Progress": max(0, min(100, int(status.percent))) if status.state == "BUSY" else
+            (100 if shown is not None and shown.code is None else 0),
+            "Step": status.step,
+            "ErrorCode": str(shown.code or "") if shown else "",
+            "NotReady": "+".join(status.missing),
+            "JobId": job_id,
+        }
+        if last is self._seen_job:
+            return values, None
+        self._seen_job = last
+        if last is not None and last.verb == "VERIFY" and last.code is None:
+            self._verifications[last.wobj] = (last.drift_mm, last.drift_deg,
+                                              "PASS" if last.passed else "FAIL",
+                                              _dt.datetime.now(_dt.timezone.utc))
+        return values, {wobj: self._result_values(wobj) for wobj in self._wobjs}
+
+    def _result_values(self, wobj: int) -> dict:
+        try:
+            stored = self.backend.current_result(wobj)
+        except StoreError as err:
+            log.error("OPC UA result of work object %d: %s", wobj, err)
+            stored, state = None, "unreadable"
+        else:
+            state = "OK" if stored is not None else "no result"
+        values: dict = {"ResultState": state}
+        if stored is not None:
+            xyz, rpy = geometry.pose_to_xyz_rpy_deg(stored.base_T_wobj)
+            details = stored.details or {}
+            frame = [float(v) for v in (*xyz, *rpy)]
+            values.update(zip(("X", "Y", "Z", "Roll", "Pitch", "Yaw"), frame))
+            values["Frame"] = frame
+            values["BaseTWobj"] = [float(v) for v in stored.base_T_wobj.ravel()]
+            for name, key in (("Uncertainty", "uncertainty_mm"),
+                              ("UncertaintyAngle", "uncertainty_deg"),
+                              ("Residual", "residual_mm")):
+                values[name] = float(details.get(key, math.nan))
+            values["ResultId"] = stored.run_id
             try:
-                await self._update()
-            except Exception:  # a bug here must not end the face silently
-                log.exception("OPC UA face: update failed")
+                values["CreationTime"] = _dt.datetime.fromisoformat(stored.time_utc)
+            except ValueError:
+                pass
+        verification = self._verifications.get(wobj)
+        if verification is not None:
+            for name, value in zip(("Drift", "DriftAngle", "Verdict", "VerificationTime"),
+                                   verification):
+                values[name] = value
+        return values
 
     async def _set(self, name: str, value, vtype: ua.VariantType, node=None) -> None:
         key = (name, id(node))
@@ -241,107 +369,40 @@ class OpcUaFace(Face):
         await (node or self._vars[name]).write_value(ua.Variant(value, vtype))
 
     async def _update(self) -> None:
-        backend = self.backend
-        status = backend.status()
-        if status.state != "NOTREADY":
-            self._was_ready = True
-        top, sub = vision_states(status.state, self._was_ready)
-        loc = ua.VariantType.LocalizedText
-        await self._set("state", ua.LocalizedText(STATE_NAMES[top]), loc)
-        await self._set("number", top, ua.VariantType.UInt32)
-        await self._set("auto_state", ua.LocalizedText(STATE_NAMES[sub]), loc)
-        await self._set("auto_number", sub, ua.VariantType.UInt32)
-        last = backend.last_job
-        shown = last if status.state != "BUSY" else None
-        string = ua.VariantType.String
-        await self._set("State", status.state, string)
-        await self._set("Verb", status.verb or (shown.verb if shown else ""), string)
-        await self._set("WorkObject", status.wobj or (shown.wobj if shown else 0),
-                        ua.VariantType.UInt16)
-        await self._set("Progress", max(0, min(100, int(status.percent))) if status.state ==
-                        "BUSY" else (100 if shown is not None and shown.code is None else 0),
-                        ua.VariantType.Byte)
-        await self._set("Step", status.step, string)
-        await self._set("ErrorCode", (shown.code or "") if shown else "", string)
-        await self._set("NotReady", "+".join(status.missing), string)
-        if last is not self._seen_job:
-            self._seen_job = last
-            if last is not None and last.verb == "VERIFY" and last.code is None:
-                self._verifications[last.wobj] = (last.drift_mm, last.drift_deg,
-                                                  "PASS" if last.passed else "FAIL",
-                                                  _dt.datetime.now(_dt.timezone.utc))
-            for wobj in self._results:
-                await self._update_result(wobj)
-        if status.state == "BUSY":
-            mine = self._job is not None and not self._job.done.is_set()
-            job_id = getattr(self._job, "run_id", "") if mine else ""
-        else:
-            job_id = getattr(shown, "run_id", "") if shown is not None else ""
-        await self._set("JobId", job_id, string)
-
-    async def _update_result(self, wobj: int) -> None:
-        nodes = self._results[wobj]
-        double, string = ua.VariantType.Double, ua.VariantType.String
-        try:
-            stored = self.backend.current_result(wobj)
-        except StoreError as err:
-            log.error("OPC UA result of work object %d: %s", wobj, err)
-            stored, state = None, "unreadable"
-        else:
-            state = "OK" if stored is not None else "no result"
-        await self._set("ResultState", state, string, nodes["ResultState"])
-        if stored is not None:
-            xyz, rpy = geometry.pose_to_xyz_rpy_deg(stored.base_T_wobj)
-            details = stored.details or {}
-            frame = [float(v) for v in (*xyz, *rpy)]
-            for name, value in zip(("X", "Y", "Z", "Roll", "Pitch", "Yaw"), frame):
-                await self._set(name, value, double, nodes[name])
-            await self._set("Frame", frame, double, nodes["Frame"])
-            await self._set("BaseTWobj", [float(v) for v in stored.base_T_wobj.ravel()],
-                            double, nodes["BaseTWobj"])
-            for name, key in (("Uncertainty", "uncertainty_mm"),
-                              ("UncertaintyAngle", "uncertainty_deg"),
-                              ("Residual", "residual_mm")):
-                await self._set(name, float(details.get(key, math.nan)), double, nodes[name])
-            await self._set("ResultId", stored.run_id, string, nodes["ResultId"])
-            try:
-                created = _dt.datetime.fromisoformat(stored.time_utc)
-            except ValueError:
-                created = None
-            if created is not None:
-                await self._set("CreationTime", created, ua.VariantType.DateTime,
-                                nodes["CreationTime"])
-        verification = self._verifications.get(wobj)
-        if verification is not None:
-            drift_mm, drift_deg, verdict, when = verification
-            await self._set("Drift", drift_mm, double, nodes["Drift"])
-            await self._set("DriftAngle", drift_deg, double, nodes["DriftAngle"])
-            await self._set("Verdict", verdict, string, nodes["Verdict"])
-            await self._set("VerificationTime", when, ua.VariantType.DateTime,
-                            nodes["VerificationTime"])
+        values, results = await self._on_daemon(self._snapshot)
+        for name, value in values.items():
+            await self._set(name, value, _STATE_TYPES.get(name) or _TYPES[name])
+        for wobj, result in (results or {}).items():
+            nodes = self._results[wobj]
+            for name, value in result.items():
+                await self._set(name, value, _TYPES[name], nodes[name])
 
     # methods (only reached by an authenticated user: _Permissions)
-    async def _start(self, verb: str, wobj_variant, full: bool) -> list[ua.Variant]:
+    def _start_job(self, verb: str, wobj: int, full: bool):
+        """On the daemon's loop: (job id, None) or (None, (code, text))."""
         try:
-            wobj = int(wobj_variant.Value if isinstance(wobj_variant, ua.Variant)
-                       else wobj_variant)
             if wobj not in self.backend.work_object_ids():
                 raise CommandError(ErrorCode.INVALID_ARGUMENT, f"no work object {wobj}")
             job = self.backend.start_job(verb, wobj, full=full)
         except CommandError as err:
-            return await self._refused(verb, err.code, err.text)
+            return None, (err.code, err.text)
         except StoreError as err:
-            return await self._refused(verb, err.code, str(err))
+            return None, (err.code, str(err))
         self._job = job
         log.info("OPC UA: %s work object %d%s", verb, wobj, " FULL" if full else "")
+        return getattr(job, "run_id", ""), None
+
+    async def _start(self, verb: str, wobj, full: bool):
+        wobj = int(wobj.Value if isinstance(wobj, ua.Variant) else wobj)
+        job_id, refused = await self._on_daemon(self._start_job, verb, wobj, full)
+        if refused is not None:
+            code, text = refused
+            log.warning("OPC UA: %s refused: %s %s", verb, code, text)
+            await self._set("LastError", f"{code},{text}", ua.VariantType.String)
+            return ua.StatusCode(STATUS_OF_CODE.get(code, ua.StatusCodes.BadInternalError))
         await self._set("LastError", "", ua.VariantType.String)
         await self._update()
-        return [ua.Variant(getattr(job, "run_id", ""), ua.VariantType.String)]
-
-    async def _refused(self, verb: str, code: ErrorCode, text: str):
-        log.warning("OPC UA: %s refused: %s %s", verb, code, text)
-        await self._set("LastError", f"{code},{text}", ua.VariantType.String)
-        return ua.StatusCode(STATUS_OF_CODE.get(code, ua.StatusCodes.BadInternalError))
+        return [ua.Variant(job_id, ua.VariantType.String)]
 
     async def _start_calibration(self, parent, wobj, full):
         return await self._start("CAL", wobj, bool(full.Value if isinstance(full, ua.Variant)
@@ -352,7 +413,8 @@ class OpcUaFace(Face):
 
     async def _abort(self, parent):
         log.info("OPC UA: ABORT")
-        self.backend.abort("OPC UA Abort")
+        await self._on_daemon(self.backend.abort, "OPC UA Abort")
+        await self._update()
         return []
 
 
@@ -394,3 +456,8 @@ _RESULT_VARIABLES = (
     ("Verdict", ua.VariantType.String, "last VERIFY: PASS, FAIL, or empty"),
     ("VerificationTime", ua.VariantType.DateTime, "when the last VERIFY ended (UTC)"),
 )
+
+#: the OPC UA type of every variable the face writes
+_TYPES = {name: vtype for name, vtype, _ in (*_STATUS_VARIABLES, *_RESULT_VARIABLES)}
+_STATE_TYPES = {"state": ua.VariantType.LocalizedText, "auto_state": ua.VariantType.LocalizedText,
+                "number": ua.VariantType.UInt32, "auto_number": ua.VariantType.UInt32}

@@ -163,6 +163,8 @@ class ModbusFace(Face):
                                                        datatype=DataType.REGISTERS)],
                              action=self._action)
                    for unit in sorted({self.settings.unit, 255})]
+        if not log.isEnabledFor(logging.DEBUG):  # "Server listening." and the like
+            logging.getLogger("pymodbus").setLevel(logging.WARNING)
         self._server = _Server(devices, address=(self.settings.bind, self.settings.port),
                                allowed=self._allowed)
         await self._server.serve_forever(background=True)
@@ -261,12 +263,14 @@ class ModbusFace(Face):
 
     def _execute(self, seq: int) -> None:
         if self.image[CMD_SESSION] != self.session:
-            raise CommandError(ErrorCode.INVALID_ARGUMENT, f"session {self.image[CMD_SESSION]} is not this "
-                               f"daemon's ({self.session}); read SESSION")
+            raise CommandError(ErrorCode.INVALID_ARGUMENT,
+                               f"session {self.image[CMD_SESSION]} is not this daemon's "
+                               f"({self.session}); read SESSION")
         try:
             request = Request(self.image[CMD_CODE])
         except ValueError:
-            raise CommandError(ErrorCode.UNKNOWN_COMMAND, f"unknown command code {self.image[CMD_CODE]}") from None
+            raise CommandError(ErrorCode.UNKNOWN_COMMAND,
+                               f"unknown command code {self.image[CMD_CODE]}") from None
         if request is Request.ABORT:
             log.info("Modbus request %d: ABORT", seq)
             self.backend.abort(f"Modbus ABORT (request {seq})")

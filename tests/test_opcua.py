@@ -1,4 +1,5 @@
-"""The OPC UA face of ``wocfd serve``, driven by asyncua's client as an MES would (docs/opcua.md)."""
+"""The OPC UA face of ``wocfd serve``, driven by asyncua's client as an MES would
+(docs/opcua.md)."""
 
 from __future__ import annotations
 

@@ -331,8 +331,9 @@ def test_not_ready_allowlist_and_unit_id_from_the_config_file(tmp_path):
         assert daemon.stop() == 0
 
 
-@pytest.mark.parametrize("block, key", [({"unit": 0}, "plc.unit"), ({"port": 70000}, "plc.port"),
-                                         ({"bind": "cell"}, "plc.bind"), ({"speed": 1}, "plc.speed")])
+@pytest.mark.parametrize("block, key", [
+    ({"unit": 0}, "plc.unit"), ({"port": 70000}, "plc.port"), ({"bind": "cell"}, "plc.bind"),
+    ({"speed": 1}, "plc.speed")])
 def test_a_bad_plc_section_names_the_key(tmp_path, block, key):
     path = sim_config(tmp_path, plc=block)
     with pytest.raises(ConfigError) as err:

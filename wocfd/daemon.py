@@ -480,8 +480,8 @@ class Daemon:
             host, port = self.server.address
             log.info("wocfd %s listening on %s:%d (state in %s)", __version__, host, port,
                      self.config.state_dir)
-            self.faces = await start_faces(self)
             tasks.append(asyncio.create_task(self._supervise(), name="worker"))
+            self.faces = await start_faces(self)
             interval = watchdog_interval_s()
             if interval:
                 tasks.append(asyncio.create_task(self._watchdog(interval), name="watchdog"))
