@@ -70,6 +70,21 @@ server:
   terminator: CRLF              # reply line ending: CRLF, CR (Keyence-style PLCs, FANUC) or LF (UR)
   max_clients: 16
 
+# The Modbus/TCP face for a PLC (docs/plc.md); off unless this section is present. Its clients
+# must be in server.allow. Port 502 needs CAP_NET_BIND_SERVICE (a drop-in: docs/plc.md).
+#plc:
+#  bind: 192.168.1.5
+#  port: 502
+#  unit: 1
+
+# The OPC UA face for MES/SCADA (docs/opcua.md; pip install 'wocfd[opcua]'); off unless present.
+# users: name -> hash from `python -m wocfd.faces --hash-password`; only they may call methods.
+#opcua:
+#  bind: 10.0.0.5
+#  port: 4840
+#  users:
+#    mes: "pbkdf2_sha256$200000$..."
+
 # VERIFY: the re-measured frame passes when it is this close to the stored one.
 verify:
   position_tolerance_mm: 0.5
