@@ -261,3 +261,12 @@ def test_opcua_users_hold_hashes_not_passwords(tmp_path):
     with pytest.raises(ConfigError) as err:
         parse_config(config_mapping(tmp_path, opcua={"users": {"mes": "secret"}}), "x.yaml")
     assert err.value.key == "opcua.users" and "hash" in str(err.value)
+
+
+def test_wocfd_states_map_onto_the_vision_state_machine():
+    from wocfd.drivers.opcua_face import vision_states
+    assert vision_states("NOTREADY", was_ready=False) == (1, 0)   # Preoperational
+    assert vision_states("NOTREADY", was_ready=True) == (3, 0)    # Error
+    for state in ("IDLE", "DONE", "ERROR"):
+        assert vision_states(state, was_ready=True) == (4, 6)     # Operational, Ready
+    assert vision_states("BUSY", was_ready=True) == (4, 7)        # SingleExecution

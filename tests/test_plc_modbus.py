@@ -348,3 +348,13 @@ def test_no_plc_section_is_no_face(tmp_path):
     assert parse_config(mapping, "x.yaml").plc is None
     assert parse_config(dict(mapping, plc={}), "x.yaml").plc.port == 502
     assert math.isclose(parse_config(dict(mapping, plc={}), "x.yaml").plc.unit, 1)
+
+
+def test_the_faces_encoders_high_word_first_and_an_int32_that_does_not_fit():
+    from wocfd.drivers.plc_modbus import INT32_INVALID, float32_words, int32_words, uint32_words
+    assert float32_words(1.0) == [0x3F80, 0x0000]
+    assert int32_words(-1.0, 1000.0) == [0xFFFF, 0xFC18]          # -1000
+    assert i32(int32_words(1234.5678, 1000.0), 0) == 1234568
+    for bad in (3e6, -3e6, math.nan, math.inf):
+        assert i32(int32_words(bad, 1000.0), 0) == INT32_INVALID
+    assert u32(uint32_words(2**32 + 5), 0) == 2**32 - 1
