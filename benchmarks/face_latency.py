@@ -4,18 +4,23 @@ pollers of ``status_latency.py`` beside them.
 Starts ``wocfd serve --sim --modbus-port 0 --opcua-port 0``, keeps it calibrating
 (``CALW,1,600,FULL`` back to back on the command port) and measures, at a fixed rate each:
 a Modbus read of the whole register map (80 registers, FC3, pyModbusTCP), an OPC UA read of
-``Status/State`` and an OPC UA method call (``StartVerification``, refused as busy while a
-calibration runs: a whole call through the daemon), plus N command-port clients polling STATUS.
-Only samples taken while the daemon was busy are counted. Results: docs/benchmarks.md,
-"PLC and MES faces".
+``Status/State`` and an OPC UA method call (``StartCalibration`` of work object 7, which is not
+configured: a whole call through the daemon's checks that can never start a run between two
+calibrations), plus N command-port clients polling STATUS.
+Only samples taken while the daemon was busy are counted. It also prints the CPU time the
+daemon process (command port, faces, not the device worker) used, which a shared machine's
+load does not change much; ``--no-faces`` runs the same calibrations and STATUS pollers
+without the faces, for comparison. Results: docs/benchmarks.md, "PLC and MES faces".
 
     .venv/bin/python benchmarks/face_latency.py --clients 8 --rate-hz 10 --seconds 30
+    .venv/bin/python benchmarks/face_latency.py --clients 8 --rate-hz 10 --seconds 30 --no-faces
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import os
 import re
 import sys
 import tempfile
@@ -84,18 +89,24 @@ async def opcua_loop(url: str, rate_hz: float, stop: threading.Event, reads: lis
             read_ms = (time.perf_counter() - t0) * 1000.0
             t0 = time.perf_counter()
             try:
-                await auto.call_method(f"{idx}:StartVerification",
-                                       ua.Variant(1, ua.VariantType.UInt16))
-                errors.append("opcua: StartVerification was accepted during a calibration")
+                await auto.call_method(f"{idx}:StartCalibration",
+                                       ua.Variant(7, ua.VariantType.UInt16), False)
+                errors.append("opcua: StartCalibration of work object 7 was accepted")
                 return
             except ua.UaStatusCodeError as err:
                 call_ms = (time.perf_counter() - t0) * 1000.0
-                refused_busy = err.code == ua.StatusCodes.BadInvalidState
-            if value == "BUSY" and refused_busy:
+                refused = err.code == ua.StatusCodes.BadInvalidArgument
+            if value == "BUSY" and refused:
                 reads.append(read_ms)
                 calls.append(call_ms)
             next_at += period
             await asyncio.sleep(max(0.0, next_at - loop.time()))
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def main() -> int:
@@ -103,15 +114,19 @@ def main() -> int:
     parser.add_argument("--clients", type=int, default=8, help="STATUS pollers")
     parser.add_argument("--rate-hz", type=float, default=10.0)
     parser.add_argument("--seconds", type=float, default=30.0)
+    parser.add_argument("--no-faces", action="store_true",
+                        help="the same load without the faces: the baseline")
     args = parser.parse_args()
+    faces = [] if args.no_faces else ["--modbus-port", "0", "--opcua-port", "0"]
     with tempfile.TemporaryDirectory(prefix="wocfd-bench-") as tmp:
         daemon = DaemonProcess(Path(tmp), "--sim", "--state-dir", str(Path(tmp) / "state"),
-                               "--modbus-port", "0", "--opcua-port", "0").start()
+                               *faces).start()
         try:
             daemon.wait_status(lambda r: r == "OK,STATUS,IDLE", timeout=60)
-            modbus_port = wait_for(r"Modbus/TCP face on 127\.0\.0\.1:(\d+)", daemon)
-            opcua_port = wait_for(r"OPC UA face on 127\.0\.0\.1:(\d+)", daemon)
-            url = f"opc.tcp://127.0.0.1:{opcua_port}/wocfd/"
+            if faces:
+                modbus_port = wait_for(r"Modbus/TCP face on 127\.0\.0\.1:(\d+)", daemon)
+                opcua_port = wait_for(r"OPC UA face on 127\.0\.0\.1:(\d+)", daemon)
+                url = f"opc.tcp://127.0.0.1:{opcua_port}/wocfd/"
             stop = threading.Event()
             status_busy, status_other, modbus_busy = [], [], []
             opcua_reads, opcua_calls, errors, outcomes = [], [], [], []
@@ -120,27 +135,33 @@ def main() -> int:
                                                                status_busy, status_other,
                                                                errors))
                         for _ in range(args.clients)]
-            threads.append(threading.Thread(target=modbus_reader, args=(
-                modbus_port, args.rate_hz, stop, modbus_busy, errors)))
-            threads.append(threading.Thread(target=lambda: asyncio.run(opcua_loop(
-                url, args.rate_hz, stop, opcua_reads, opcua_calls, errors))))
+            if faces:
+                threads.append(threading.Thread(target=modbus_reader, args=(
+                    modbus_port, args.rate_hz, stop, modbus_busy, errors)))
+                threads.append(threading.Thread(target=lambda: asyncio.run(opcua_loop(
+                    url, args.rate_hz, stop, opcua_reads, opcua_calls, errors))))
+            cpu0 = cpu_seconds(daemon.proc.pid)
             for t in threads:
                 t.start()
             time.sleep(args.seconds)
+            cpu = cpu_seconds(daemon.proc.pid) - cpu0
             stop.set()
             for t in threads:
                 t.join(600)
         finally:
             code = daemon.stop()
     ok = [d for r, d in outcomes if r == "OK,CALW,1"]
-    print(f"wocfd serve --sim with the Modbus and OPC UA faces, {args.clients} STATUS clients, "
-          f"every loop at {args.rate_hz:g} Hz, {args.seconds:g} s")
+    print(f"wocfd serve --sim {'without' if args.no_faces else 'with'} the Modbus and OPC UA "
+          f"faces, {args.clients} STATUS clients, every loop at {args.rate_hz:g} Hz, "
+          f"{args.seconds:g} s; load average {os.getloadavg()[0]:.1f}")
+    print(f"daemon process CPU: {cpu:.2f} s in {args.seconds:g} s "
+          f"({100.0 * cpu / args.seconds:.1f} % of one core)")
     print(f"calibrations: {len(ok)} ok of {len(outcomes)}"
           + (f", {sum(ok) / len(ok):.1f} s wall each" if ok else ""))
     print(summary("STATUS while BUSY", status_busy))
     print(summary("Modbus read of 80 registers while BUSY", modbus_busy))
     print(summary("OPC UA read of Status/State while BUSY", opcua_reads))
-    print(summary("OPC UA method call (refused busy) while BUSY", opcua_calls))
+    print(summary("OPC UA method call while BUSY", opcua_calls))
     print(f"errors: {len(errors)}" + (f" (first: {errors[0]})" if errors else ""))
     print(f"daemon exit code: {code}")
     return 0 if not errors and code == 0 and len(ok) == len(outcomes) else 1
