@@ -23,6 +23,7 @@ from . import geometry
 from .calibration.model import FRAME_ROLES, CalibrationParams, DesignatedPoint, WorkObjectSpec
 from .clock import Clock
 from .errors import ConfigError, StoreError, WocfdError
+from .faces import OpcUaConfig, PlcConfig
 from .plugins import (CAMERA_GROUP, INJECTED_ARGUMENTS, ROBOT_GROUP, Camera, Robot,
                       create_plugin, load_plugin)
 from .safety import SafetyLimits
@@ -158,6 +159,9 @@ class Config:
     web: WebConfig = field(default_factory=WebConfig)
     state_dir: Path = Path(DEFAULT_STATE_DIR)
     log_level: str = "info"
+    #: the faces beside the command port (wocfd.faces); None = off
+    plc: PlcConfig | None = None
+    opcua: OpcUaConfig | None = None
 
     def build_robot(self, clock: Clock | None = None) -> Robot:
         """The configured robot plugin (not connected), with the safety limits injected.
@@ -191,7 +195,7 @@ class Config:
 # --- loading ---------------------------------------------------------------------------------
 
 _TOP_KEYS = ("robot", "camera", "work_objects", "calibration", "safety", "server", "verify",
-             "audit", "web", "state_dir", "log_level")
+             "audit", "web", "state_dir", "log_level", "plc", "opcua")
 
 
 def load_config(path: str | Path) -> Config:
@@ -350,6 +354,9 @@ def _parse(mapping: Any, source: str, errors: list[ConfigError]) -> Config | Non
         sections[key] = _dataclass(cls, mapping.get(key), source, key, errors)
     if sections["web"] is not None and sections["web"].problem():
         errors.append(ConfigError(source, "web.token", sections["web"].problem()))
+    for key, cls in (("plc", PlcConfig), ("opcua", OpcUaConfig)):  # off unless present
+        if mapping.get(key) is not None:
+            sections[key] = _dataclass(cls, mapping[key], source, key, errors)
     state_dir = _checked(mapping.get("state_dir", DEFAULT_STATE_DIR), str, source, "state_dir",
                          errors)
     if isinstance(state_dir, str) and "\0" in state_dir:

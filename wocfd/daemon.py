@@ -26,6 +26,7 @@ from . import __version__
 from .children import module_command
 from .config import Config, read_config
 from .errors import CommandError, ConfigError, ErrorCode, StoreError
+from .faces import Face, start_faces, stop_faces
 from .server import CommandProcessor, CommandServer, JobView, Status
 from .store import Store, StoredResult, camera_identity
 
@@ -208,6 +209,7 @@ class Daemon:
         self._stop_reason = ""
         self._status_text = ""
         self.server: CommandServer | None = None
+        self.faces: list[Face] = []
         self.exit_code = 0
         #: called with (kind, body) for every worker message and ("job_finished", job)
         self.listeners: list = []
@@ -245,6 +247,11 @@ class Daemon:
 
     def current_result(self, wobj: int) -> StoredResult | None:
         return self.store.current(wobj)
+
+    @property
+    def last_job(self) -> Job | None:
+        """The last finished run (for the faces: its code, VERIFY's drift and verdict)."""
+        return self._last
 
     def start_job(self, verb: str, wobj: int, *, full: bool, origin: str = "command port") -> Job:
         if self._stopping:
@@ -517,9 +524,12 @@ class Daemon:
                 kept.append(f"state_dir ({old.state_dir})")
             if new.web != old.web:
                 kept.append("web (as started)")
+            kept += [f"{face} (as started)" for face in ("plc", "opcua")
+                     if getattr(new, face) != getattr(old, face)]
             new = new.replace(server=dataclasses.replace(new.server, bind=old.server.bind,
                                                          port=old.server.port),
-                              state_dir=old.state_dir, web=old.web)
+                              state_dir=old.state_dir, web=old.web, plc=old.plc,
+                              opcua=old.opcua)
             if kept:
                 log.warning("reload: %s changed; that takes a restart, keeping %s",
                             ", ".join(k.split(" ")[0] for k in kept), ", ".join(kept))
@@ -589,6 +599,7 @@ class Daemon:
             tasks.append(asyncio.create_task(self._watch_disk(), name="disk"))
             if self.disk_error:
                 self._disk_checked.set()
+            self.faces = await start_faces(self)
             interval = watchdog_interval_s()
             if interval:
                 tasks.append(asyncio.create_task(self._watchdog(interval), name="watchdog"))
@@ -621,6 +632,7 @@ class Daemon:
                           job.verb, job.wobj, STOP_TIMEOUT_S)
                 self.exit_code = 1
         await asyncio.sleep(0.2)  # let waiting CALW clients write their replies
+        await stop_faces(self.faces)
         if self.server is not None:
             await self.server.close()
         if self.web is not None:
