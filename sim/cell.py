@@ -39,7 +39,7 @@ class EmulatorEntry:
 
 #: kind -> emulator; ``start(world, host, port, options) -> handle with close()``
 EMULATORS: dict[str, EmulatorEntry] = {
-    "ur": EmulatorEntry("wocfd.sim.ur_emulator:start", None,
+    "ur": EmulatorEntry("wocfd.sim.ur.servers:start", None,
                         "UR controller for ur_rtde (RTDE 30004, dashboard 29999, script 30003)"),
     "modbus": EmulatorEntry("wocfd.sim.modbus_emulator:start", 1502,
                             "Modbus/TCP controller by the docs/modbus.md register map"),
@@ -161,7 +161,9 @@ class SimCellProcess:
         import subprocess
         import time
 
-        self.proc = subprocess.Popen([sys.executable, "-m", "wocfd.sim.cell", *args],
+        from wocfd.children import module_command
+
+        self.proc = subprocess.Popen(module_command("wocfd.sim.cell", *args),
                                      stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True)
         self.lines: list[str] = []

@@ -71,7 +71,7 @@ def test_bad_arguments_are_clear_errors():
     with pytest.raises(ConfigError, match="unknown emulator"):
         cell.start_emulator("abb", None, HOST, None, {})
     with pytest.raises(ConfigError, match="fixed"):
-        from wocfd.sim.ur_emulator import start
+        from wocfd.sim.ur.servers import start
         start(None, HOST, 1234, {})
 
 
@@ -109,3 +109,5 @@ def test_the_example_config_calibrates_through_the_sim_cell(tmp_path):
     result = json.loads(proc.stdout)
     truth = [497.105, 65.8, 88.004]          # the scene's hidden base_T_wobj
     assert np.allclose(result["pose"]["xyz"], truth, atol=0.2)
+    # at --time-scale 10 the robot's own time is not what this PC's clock saw: say which
+    assert result["stats"]["robot_time_clock"] == "wall"

@@ -17,15 +17,16 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import time
 from collections.abc import Collection
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 
 from . import __version__
-from .config import Config, check_config, load_config
+from .children import module_command
+from .config import Config, read_config
 from .errors import CommandError, ConfigError, ErrorCode, StoreError
+from .faces import Face, start_faces, stop_faces
 from .server import CommandProcessor, CommandServer, JobView, Status
 from .store import Store, StoredResult, camera_identity
 
@@ -39,6 +40,8 @@ RESTART_MAX_S = 30.0
 STOP_TIMEOUT_S = 10.0
 #: how long a stop waits for the worker to close the devices and exit
 WORKER_EXIT_S = 5.0
+#: how often an unwritable state directory (disk full, read-only) is tried again
+DISK_RETRY_S = 5.0
 
 
 # --- sd_notify -------------------------------------------------------------------------------
@@ -108,7 +111,7 @@ class WorkerProcess:
         ours, theirs = socket.socketpair()
         try:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "wocfd.worker", str(theirs.fileno())],
+                module_command("wocfd.worker", str(theirs.fileno())),
                 pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
         finally:
             theirs.close()
@@ -181,8 +184,19 @@ class Daemon:
         self.cli_log_level = cli_log_level
         #: command-line settings that win over the file, also after a reload
         self.overrides = overrides or (lambda cfg: cfg)
-        self.store = Store(config.state_dir, keep_runs=config.audit.keep_runs,
-                           keep_days=config.audit.keep_days, images=config.audit.images)
+        #: why the state directory cannot be written ("" when it can): the daemon still serves
+        #: what it can (PING, STATUS, RESULT, POSE), reports ``disk`` and retries
+        self.disk_error = ""
+        store_options = dict(keep_runs=config.audit.keep_runs, keep_days=config.audit.keep_days,
+                             images=config.audit.images)
+        try:
+            self.store = Store(config.state_dir, **store_options)
+        except StoreError as err:
+            self.store = Store(config.state_dir, **store_options, probe=False,
+                               housekeeping=False)  # still raises when there is no directory
+            self.disk_error = str(err)
+            log.error("%s; serving stored results, retrying every %.0f s", err, DISK_RETRY_S)
+        self._disk_checked = asyncio.Event()
         self.robot_error = "device worker starting"
         self.camera_error = "device worker starting"
         self.worker: WorkerProcess | None = None
@@ -195,7 +209,11 @@ class Daemon:
         self._stop_reason = ""
         self._status_text = ""
         self.server: CommandServer | None = None
+        self.faces: list[Face] = []
         self.exit_code = 0
+        #: called with (kind, body) for every worker message and ("job_finished", job)
+        self.listeners: list = []
+        self.web = None  # wocfd.web.WebFace, when config.web.enabled
 
     @property
     def log_level(self) -> str:
@@ -211,7 +229,8 @@ class Daemon:
 
     def missing(self) -> tuple[str, ...]:
         return tuple(name for name, error in (("robot", self.robot_error),
-                                              ("camera", self.camera_error)) if error)
+                                              ("camera", self.camera_error),
+                                              ("disk", self.disk_error)) if error)
 
     def status(self) -> Status:
         job = self._job
@@ -249,7 +268,12 @@ class Daemon:
             raise CommandError(ErrorCode.NO_RESULT, "no camera calibration cached; run CAL first")
         return cached
 
-    def start_job(self, verb: str, wobj: int, *, full: bool) -> Job:
+    @property
+    def last_job(self) -> Job | None:
+        """The last finished run (for the faces: its code, VERIFY's drift and verdict)."""
+        return self._last
+
+    def start_job(self, verb: str, wobj: int, *, full: bool, origin: str = "command port") -> Job:
         if self._stopping:
             raise CommandError(ErrorCode.NOT_READY, "shutting down")
         if self._job is not None:
@@ -275,12 +299,12 @@ class Daemon:
             "run_id": job.run_id, "verb": verb, "wobj": wobj, "full": full, "config": config,
             "camera_calibration": cached,
             "stored_base_T_wobj": None if stored is None else stored.base_T_wobj,
-            "stored_run_id": "" if stored is None else stored.run_id})
+            "stored_run_id": "" if stored is None else stored.run_id, "origin": origin})
         if not sent:
             raise CommandError(ErrorCode.NOT_READY, "device worker not running")
         self._job = job
-        log.info("%s work object %d started (run %s%s)", verb, wobj, job.run_id,
-                 ", full recalibration" if full else "")
+        log.info("%s work object %d started from the %s (run %s%s)", verb, wobj, origin,
+                 job.run_id, ", full recalibration" if full else "")
         self._update_status()
         return job
 
@@ -296,8 +320,21 @@ class Daemon:
                 self.worker.send("abort", {"run_id": job.run_id, "reason": reason})
         return True
 
+    def request_frame(self) -> bool:
+        """Ask the device worker for one live-view frame (it rate-limits and never moves the
+        robot); it arrives as a ``frame`` message to the listeners."""
+        return self.worker is not None and self.worker.send("preview", None)
+
+    def _tell(self, kind: str, body) -> None:
+        for listener in list(self.listeners):
+            try:
+                listener(kind, body)
+            except Exception:  # a listener's bug must not cut the daemon off from its worker
+                log.exception("listener of %r", kind)
+
     # messages from the worker ----------------------------------------------------------------
     def _on_worker_message(self, kind: str, body: dict) -> None:
+        self._tell(kind, body)
         if kind == "devices":
             self.robot_error = body["robot_error"]
             self.camera_error = body["camera_error"]
@@ -320,16 +357,58 @@ class Daemon:
         self._job = None
         self._last = job
         job.done.set()
+        self._tell("job_finished", job)
         if job.code is None:
             log.info("%s work object %d finished", job.verb, job.wobj)
         else:
             log.error("%s of work object %d failed (%s %s): %s", job.verb, job.wobj, job.code,
                       job.code.text, job.message)
+        if job.code == ErrorCode.STORE_UNREADABLE:  # the state directory may be full: look
+            self._disk_checked.set()
         if self._restart_worker and self.worker is not None:
             self.worker.send("shutdown", None)  # the supervisor starts the new one
         self._update_status()
 
+    async def _watch_disk(self) -> None:
+        """Probe the state directory when a write failed (and at start); while it cannot be
+        written, report ``disk`` and probe again every ``DISK_RETRY_S``."""
+        while True:
+            await self._disk_checked.wait()
+            self._disk_checked.clear()
+            problem = await asyncio.to_thread(self.store.write_problem)
+            if problem and not self.disk_error:
+                log.error("state directory %s: %s; retrying every %.0f s",
+                          self.store.root, problem, DISK_RETRY_S)
+            self.disk_error = f"state directory: {problem}" if problem else ""
+            if not problem:
+                try:
+                    await asyncio.to_thread(self.store.housekeeping)
+                except (OSError, StoreError) as err:
+                    log.error("state directory housekeeping: %s", err)
+                    self.disk_error = f"state directory: {err}"
+                if not self.disk_error:
+                    log.info("state directory %s writable", self.store.root)
+            self._update_status()
+            if self.disk_error:
+                await asyncio.sleep(DISK_RETRY_S)
+                self._disk_checked.set()
+
     async def _supervise(self) -> None:
+        """Keep one device worker running, whatever goes wrong in the supervision itself (a
+        silent end of this task would leave STATUS BUSY for ever)."""
+        while not self._stopping:
+            try:
+                await self._supervise_workers()
+            except Exception:
+                log.exception("device worker supervision failed; resuming")
+                job = self._job
+                if job is not None and (self.worker is None or not self.worker.alive):
+                    job.code = ErrorCode.INTERNAL
+                    job.message = "device worker lost during the run"
+                    self._job_finished(job)
+                await asyncio.sleep(RESTART_FIRST_S)
+
+    async def _supervise_workers(self) -> None:
         """Keep one device worker running; restart a dead one with back-off."""
         delay = RESTART_FIRST_S
         while not self._stopping:
@@ -349,15 +428,20 @@ class Daemon:
             if job is not None:  # it died under a run: say so, on the port and in the record
                 job.code = ErrorCode.INTERNAL
                 job.message = f"device worker exited ({code}) during the run"
-                self.store.mark_interrupted(job.run_id, job.message)
+                try:  # a full disk must not stop the supervision (STATUS BUSY for ever)
+                    self.store.mark_interrupted(job.run_id, job.message)
+                except (OSError, StoreError) as err:
+                    log.error("audit record of run %s: %s", job.run_id, err)
+                    self._disk_checked.set()
                 self._job_finished(job)
             self.robot_error = self.camera_error = "device worker not running"
             self._update_status()
             if code != 0:  # it may have died in the middle of a write
                 try:
                     self.store.housekeeping()
-                except OSError as err:
+                except (OSError, StoreError) as err:
                     log.error("state directory housekeeping: %s", err)
+                    self._disk_checked.set()
             if self._stopping:
                 break
             if self._planned_restart:
@@ -389,9 +473,10 @@ class Daemon:
         if job is not None:
             parts.append(f"{'calibrating' if job.verb == 'CAL' else 'verifying'} work object "
                          f"{job.wobj} ({job.percent}%{', ' + job.step if job.step else ''})")
+        errors = {"robot": self.robot_error, "camera": self.camera_error,
+                  "disk": self.disk_error}
         for name in self.missing():
-            error = self.robot_error if name == "robot" else self.camera_error
-            parts.append(f"{name} not ready: {error}")
+            parts.append(f"{name} not ready: {errors[name]}")
         if not parts:
             last = self._last
             if last is None:
@@ -413,31 +498,58 @@ class Daemon:
             sd_notify(f"STATUS={text}")
 
     # reload ----------------------------------------------------------------------------------
-    def reload(self) -> bool:
-        """Re-read the config file (SIGHUP). A bad file is rejected and the old one stays."""
+    def _on_sighup(self) -> None:
+        """SIGHUP: reload in a task, one at a time (a second SIGHUP during a reload waits)."""
+        self._reloads = getattr(self, "_reloads", 0) + 1
+        if self._reloads == 1:
+            asyncio.get_running_loop().create_task(self._reload_queued(), name="reload")
+
+    async def _reload_queued(self) -> None:
+        try:
+            while self._reloads:
+                await self.reload()
+                self._reloads -= 1
+        finally:
+            self._reloads = 0
+
+    @staticmethod
+    def _read_config(path: str):
+        """``(errors, config)`` of ``path``: parsed in a thread, never on the event loop."""
+        config, errors = read_config(path)
+        return errors, config
+
+    async def reload(self) -> bool:
+        """Re-read the config file (SIGHUP). A bad file is rejected and the old one stays.
+        The file is read and validated off the event loop (with the config limits), so the
+        port and the watchdog keep running whatever the file holds."""
         if self.config_path is None:
             log.warning("SIGHUP: no config file to reload (sim mode)")
             return False
         now_us = time.clock_gettime_ns(time.CLOCK_MONOTONIC) // 1000
         sd_notify(f"RELOADING=1\nMONOTONIC_USEC={now_us}")
         try:
-            errors = check_config(self.config_path)
+            errors, loaded = await asyncio.to_thread(self._read_config, self.config_path)
             if errors:
                 for err in errors:
                     log.error("reload: %s", err)
                 log.error("reload rejected: %d error(s) in %s; the running configuration stays",
                           len(errors), self.config_path)
                 return False
-            new = self.overrides(load_config(self.config_path))
+            new = self.overrides(loaded)
             old = self.config
             kept = []
             if (new.server.bind, new.server.port) != (old.server.bind, old.server.port):
                 kept.append(f"server.bind/port ({old.server.bind}:{old.server.port})")
             if new.state_dir != old.state_dir:
                 kept.append(f"state_dir ({old.state_dir})")
+            if new.web != old.web:
+                kept.append("web (as started)")
+            kept += [f"{face} (as started)" for face in ("plc", "opcua")
+                     if getattr(new, face) != getattr(old, face)]
             new = new.replace(server=dataclasses.replace(new.server, bind=old.server.bind,
                                                          port=old.server.port),
-                              state_dir=old.state_dir)
+                              state_dir=old.state_dir, web=old.web, plc=old.plc,
+                              opcua=old.opcua)
             if kept:
                 log.warning("reload: %s changed; that takes a restart, keeping %s",
                             ", ".join(k.split(" ")[0] for k in kept), ", ".join(kept))
@@ -450,7 +562,8 @@ class Daemon:
             if self.server is not None:
                 self.server.reconfigure(networks=new.server.networks,
                                         terminator=new.server.terminator_bytes,
-                                        max_clients=new.server.max_clients)
+                                        max_clients=new.server.max_clients,
+                                        max_clients_per_address=new.server.max_clients_per_address)
             if self.cli_log_level is None:
                 logging.getLogger().setLevel(new.log_level.upper())
                 if self.worker is not None:
@@ -482,17 +595,31 @@ class Daemon:
         cfg = self.config.server
         self.server = CommandServer(CommandProcessor(self), bind=cfg.bind, port=cfg.port,
                                     networks=cfg.networks, terminator=cfg.terminator_bytes,
-                                    max_clients=cfg.max_clients)
+                                    max_clients=cfg.max_clients,
+                                    max_clients_per_address=cfg.max_clients_per_address)
         for sig, reason in ((signal.SIGTERM, "SIGTERM"), (signal.SIGINT, "SIGINT")):
             loop.add_signal_handler(sig, self.request_stop, reason)
-        loop.add_signal_handler(signal.SIGHUP, self.reload)
+        loop.add_signal_handler(signal.SIGHUP, self._on_sighup)
         tasks = []
         try:
             await self.server.start()
             host, port = self.server.address
             log.info("wocfd %s listening on %s:%d (state in %s)", __version__, host, port,
                      self.config.state_dir)
+            if self.config.web.enabled:
+                from .web import WebFace
+                self.web = WebFace(self)
+                try:
+                    await self.web.start()
+                except OSError as err:  # the cell runs on without its page
+                    log.error("web page not started on %s:%d: %s; the command port runs on",
+                              self.config.web.bind, self.config.web.port, err)
+                    self.web = None
             tasks.append(asyncio.create_task(self._supervise(), name="worker"))
+            tasks.append(asyncio.create_task(self._watch_disk(), name="disk"))
+            if self.disk_error:
+                self._disk_checked.set()
+            self.faces = await start_faces(self)
             interval = watchdog_interval_s()
             if interval:
                 tasks.append(asyncio.create_task(self._watchdog(interval), name="watchdog"))
@@ -525,8 +652,11 @@ class Daemon:
                           job.verb, job.wobj, STOP_TIMEOUT_S)
                 self.exit_code = 1
         await asyncio.sleep(0.2)  # let waiting CALW clients write their replies
+        await stop_faces(self.faces)
         if self.server is not None:
             await self.server.close()
+        if self.web is not None:
+            await self.web.close()
         if self.worker is not None:
             await self.worker.stop()
         for task in tasks:

@@ -21,6 +21,7 @@ SUBCOMMAND_MODULES = [
     "wocfd.cli.bench",
     "wocfd.cli.cameras",
     "wocfd.cli.snapshot",
+    "wocfd.cli.replay",
     "wocfd.cli.sim_cell",
     "wocfd.cli.serve",
 ]

@@ -40,6 +40,19 @@ def register(subparsers) -> None:
     serve.add_argument("--state-dir", metavar="DIR",
                        help="state directory (overrides the config; --sim: default a "
                             "temporary directory removed at exit)")
+    serve.add_argument("--web-port", type=int, metavar="N",
+                       help="port of the web page and HTTP API (overrides the config's web.port; "
+                            "0 = any free port)")
+    serve.add_argument("--web-token", metavar="T",
+                       help="token that enables the web page's actions (overrides web.token)")
+    serve.add_argument("--no-web", action="store_true", help="serve no web page")
+    serve.add_argument("--modbus-port", type=int, metavar="N",
+                       help="serve the Modbus/TCP face for PLCs on port N (docs/plc.md; "
+                            "overrides plc.port, turns the face on; 0 = any free port)")
+    serve.add_argument("--opcua-port", type=int, metavar="N",
+                       help="serve the OPC UA face on port N (docs/opcua.md; overrides "
+                            "opcua.port, turns the face on; with --sim the user sim/sim may "
+                            "call methods)")
     serve.set_defaults(func=run_serve)
 
     check = subparsers.add_parser(
@@ -78,6 +91,20 @@ def sim_config(scene_path: str | None, state_dir: Path) -> Config:
                   camera=dict(block), work_objects={spec.id: spec}, state_dir=state_dir)
 
 
+def face_overrides(cfg: Config, args: argparse.Namespace) -> Config:
+    """``--modbus-port`` and ``--opcua-port``: the face on, on that port."""
+    from ..faces import OpcUaConfig, PlcConfig
+    if getattr(args, "modbus_port", None) is not None:
+        cfg = cfg.replace(plc=dataclasses.replace(cfg.plc or PlcConfig(), port=args.modbus_port))
+    if getattr(args, "opcua_port", None) is not None:
+        opcua = dataclasses.replace(cfg.opcua or OpcUaConfig(), port=args.opcua_port)
+        if args.sim and not opcua.users:
+            from ..faces import SIM_OPCUA_USERS
+            opcua = dataclasses.replace(opcua, users=dict(SIM_OPCUA_USERS))
+        cfg = cfg.replace(opcua=opcua)
+    return cfg
+
+
 def run_serve(args: argparse.Namespace) -> int:
     # A reload asked for while starting must not kill the daemon (SIGHUP's default action);
     # the event loop installs the real handler once it runs.
@@ -113,7 +140,15 @@ def run_serve(args: argparse.Namespace) -> int:
                 port=args.port if args.port is not None else cfg.server.port)
             if args.state_dir:
                 cfg = cfg.replace(state_dir=Path(args.state_dir).resolve())
-            return cfg.replace(server=server)
+            web = cfg.web
+            if args.web_port is not None or args.web_token is not None or args.no_web:
+                web = dataclasses.replace(
+                    web, port=web.port if args.web_port is None else args.web_port,
+                    token=web.token if args.web_token is None else args.web_token,
+                    enabled=web.enabled and not args.no_web)
+                if web.problem():
+                    raise ValueError(f"web: {web.problem()}")
+            return face_overrides(cfg.replace(server=server, web=web), args)
 
         try:
             config = overrides(config)
