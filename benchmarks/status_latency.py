@@ -102,7 +102,7 @@ def open_browser(web_port: int, nice: int = 0):
 def camera_fps(driver) -> str:
     try:
         return driver.find_element("id", "fps").text
-    except Exception as err:  # report, do not hide
+    except Exception as err:  # noqa: BLE001 (report, do not hide)
         return repr(err)
 
 

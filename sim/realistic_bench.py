@@ -59,7 +59,7 @@ def run_scene(seed: int, method: str = "improved") -> list[dict]:
                 row.update(outcome="refused", reason=str(err), code=err.code)
                 out.append(row)
                 continue
-            except Exception as err:   # a bug: counted, shown, never hidden
+            except Exception as err:  # noqa: BLE001 (a bug: counted, shown, never hidden)
                 row.update(outcome="crash", reason=f"{type(err).__name__}: {err}",
                            trace=traceback.format_exc(limit=3))
                 out.append(row)

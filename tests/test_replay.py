@@ -44,7 +44,8 @@ def test_the_command_prints_the_frame_and_exits_by_the_outcome(tmp_path):
     assert done.returncode == 0, done.stderr
     assert "replayed frame: xyz" in done.stdout and "identical" in done.stdout
     as_json = subprocess.run([sys.executable, "-m", "wocfd", "replay", "--json",
-                              str(RUNS / "verify")], capture_output=True, text=True, timeout=120, check=False)
+                              str(RUNS / "verify")], capture_output=True, text=True, timeout=120,
+                             check=False)
     doc = json.loads(as_json.stdout)
     assert doc["identical"] and doc["replayed"]["xyz_mm"] == doc["recorded"]["xyz_mm"]
     bare = tmp_path / "bare"

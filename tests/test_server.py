@@ -4,7 +4,6 @@ test_daemon.py, as a subprocess with the real engine and the simulator)."""
 import asyncio
 import math
 import re
-import socket
 from dataclasses import dataclass, field
 from pathlib import Path
 

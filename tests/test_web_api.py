@@ -268,7 +268,8 @@ def test_a_read_only_page_behind_the_allowlist(tmp_path):
 
 def test_actions_on_a_public_address_need_a_token():
     base = {"robot": {"driver": "sim"}, "camera": {"driver": "sim"},
-            "work_objects": [{"id": 1, "name": "p", "nominal": {"xyz": [0, 0, 0], "rpy_deg": [0, 0, 0]},
+            "work_objects": [{"id": 1, "name": "p",
+                              "nominal": {"xyz": [0, 0, 0], "rpy_deg": [0, 0, 0]},
                               "points": {"origin": {"name": "o", "xyz": [0, 0, 0]},
                                          "x_axis": {"name": "x", "xyz": [1, 0, 0]},
                                          "xy_plane": {"name": "y", "xyz": [0, 1, 0]}}}]}

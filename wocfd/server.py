@@ -477,7 +477,8 @@ def quality_fields(stored) -> list[str]:
     except (KeyError, TypeError, ValueError):
         values, points = (math.nan,), 0
     if not all(math.isfinite(v) for v in values):
-        raise CommandError(ErrorCode.NO_RESULT, f"no uncertainty recorded for work object {stored.work_object}")
+        raise CommandError(ErrorCode.NO_RESULT,
+                           f"no uncertainty recorded for work object {stored.work_object}")
     return [fixed(values[0], 3), fixed(values[1], 4), fixed(values[2], 3), str(points),
             stored.time_utc]
 

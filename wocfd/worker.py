@@ -11,8 +11,8 @@ The parent sends (over a socket pair, ``multiprocessing.connection`` framing) ``
 ``("shutdown", None)``; the worker sends ``("devices", {...})``, ``("progress", {...})``,
 ``("finished", {...})`` and ``("frame", {...})``. A ``preview`` asks for one live-view frame
 (:mod:`wocfd.preview`): while idle the main thread grabs one, during a run the last image the
-run took is sent; at most one per ``preview.MIN_PERIOD_S``, and the robot never moves for it. The main
-thread connects the devices (with back-off), checks them while idle and runs one job at a
+run took is sent; at most one per ``preview.MIN_PERIOD_S``, and the robot never moves for it.
+The main thread connects the devices (with back-off), checks them while idle and runs one job at a
 time; a receiver thread takes the parent's messages, so an abort (and ``Robot.stop()``) gets
 through while a move blocks. When the parent goes away the worker aborts, stops the robot and
 exits.
@@ -255,7 +255,7 @@ class DeviceWorker:
             self.send("frame", preview.frame_message(
                 image, stamp, detection=detection, target_px=target, source="run",
                 purpose=purpose, seq=self._preview_seq))
-        except Exception as err:  # the live view must never disturb a run
+        except Exception as err:  # noqa: BLE001 (the live view must never disturb a run)
             log.debug("live view frame: %s", err)
 
     def idle_preview(self) -> None:
@@ -269,7 +269,7 @@ class DeviceWorker:
         self._preview_due()
         try:
             self.send("frame", preview.live_frame(self.camera, self._preview_seq))
-        except Exception as err:
+        except Exception as err:  # noqa: BLE001 (the live view is best effort)
             log.debug("live view frame: %s", err)
             self.send("frame", {"jpeg": b"", "error": f"camera: {short(err)}",
                                 "seq": self._preview_seq, "source": "live"})
@@ -326,7 +326,7 @@ class DeviceWorker:
             return
         try:
             text = camera.problem()
-        except Exception as err:  # a plugin bug: say so, do not stop the worker
+        except Exception as err:  # noqa: BLE001 (a plugin bug: say so, do not stop the worker)
             text = f"camera health check failed: {short(err)}"
         if text != self.camera_error:
             (log.warning if text else log.info)("camera %s", text or "delivers frames again")
@@ -433,7 +433,7 @@ class DeviceWorker:
         if finished is not None:  # a robot whose own program moves is told the run ended
             try:
                 finished(job.wobj, code, message)
-            except Exception as err:
+            except Exception as err:  # noqa: BLE001 (the run's outcome still goes out)
                 log.error("telling the robot the run ended: %s", err)
         self.send("finished", {"run_id": job.run_id, "code": code, "message": message,
                                **outcome.get("verify", {})})

@@ -99,11 +99,11 @@ class UrEmulatorProcess:
                 self.control = UrEmulatorControl(host, self.control_port, timeout_s=5.0)
                 self.control.request("ping")
                 return
-            except OSError:
+            except OSError as err:
                 if time.monotonic() > deadline:
                     self.close()
                     raise RuntimeError(f"UR emulator on {host} did not start in "
-                                       f"{start_timeout_s:.0f} s")
+                                       f"{start_timeout_s:.0f} s") from err
                 time.sleep(0.05)
 
     def close(self) -> None:

@@ -114,7 +114,7 @@ POINTS_PROGRESS_SPAN = 0.55
 
 
 def calibrate(robot: Robot, camera: Camera, wobj: WorkObjectSpec,
-              params: CalibrationParams = CalibrationParams(), *,
+              params: CalibrationParams = CalibrationParams(), *,  # noqa: B008 (frozen)
               camera_calibration: CameraCalibration | None = None,
               observer: CalibrationObserver | None = None,
               abort: threading.Event | None = None,
@@ -407,9 +407,9 @@ class ImprovedRun(RunBase):
             try:
                 return self._look_first()
             except CalibrationError as again:
-                raise self.fail(f"no cusp in view from the start pose nor {self.wobj.standoff_mm:.0f}"
-                                " mm above the nominal origin; teach a search_pose for this work "
-                                "object") from again
+                raise self.fail("no cusp in view from the start pose nor "
+                                f"{self.wobj.standoff_mm:.0f} mm above the nominal origin; "
+                                "teach a search_pose for this work object") from again
 
     def _look_first(self) -> np.ndarray:
         pixel, _, self.first_image = self.look_detection("the anchor feature")
@@ -449,7 +449,8 @@ class ImprovedRun(RunBase):
             self.move_to(pose, "centring the anchor on the target pixel")
             u = self.look("the anchor feature", predicted=target, gate_px=self.probe_gate())
         if np.linalg.norm(target - u) > CENTRE_FAIL_PX:
-            raise self.fail(f"the anchor did not reach the target pixel ({np.linalg.norm(target - u):.1f} px off)")
+            raise self.fail("the anchor did not reach the target pixel "
+                            f"({np.linalg.norm(target - u):.1f} px off)")
         return pose, u
 
     @staticmethod
@@ -715,7 +716,7 @@ class ImprovedRun(RunBase):
                 log.info("%s; measuring the other points first", err.reason)
                 waiting.append((_PointTrack(track.point), err))
                 if not remaining:
-                    raise waiting[0][1]
+                    raise waiting[0][1]  # noqa: B904 (the first failure is the one to report)
                 continue
             done.append(track)
             remaining += [t for t, _ in waiting]        # more geometry known: try them again
@@ -761,10 +762,11 @@ class ImprovedRun(RunBase):
                 raise self.fail(f"point {track.point.name} did not converge in {moves} moves")
             if moves and np.linalg.norm(target[:3, 3] - self.pose[:3, 3]) > p.max_correction_mm \
                     and view == self.view:
-                raise self.fail(f"a correction of {np.linalg.norm(target[:3, 3] - self.pose[:3, 3]):.1f} "
+                correction_mm = np.linalg.norm(target[:3, 3] - self.pose[:3, 3])
+                raise self.fail(f"a correction of {correction_mm:.1f} "
                                 f"mm for point {track.point.name} exceeds max_correction_mm")
-            self._move_in_view(lambda: self.model.pose_for(estimate, view), view,
-                               f"point {track.point.name}")
+            self._move_in_view(lambda: self.model.pose_for(estimate, view),  # noqa: B023 (called now)
+                               view, f"point {track.point.name}")
             moves += 1
             self.view = view
             self.stats.servo_iterations += 1

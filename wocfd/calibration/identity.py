@@ -21,8 +21,8 @@ that explains most of the misfit is named.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -55,16 +55,16 @@ class Appearance:
     bisector_rad: float
 
     @classmethod
-    def of(cls, detection) -> "Appearance":
+    def of(cls, detection) -> Appearance:
         return cls(float(detection.opening_rad), float(detection.bisector_rad))
 
-    def misfit(self, other: "Appearance") -> tuple[float, float]:
+    def misfit(self, other: Appearance) -> tuple[float, float]:
         """(opening difference, bisector difference) in rad, the latter wrapped to 0..pi."""
         d_open = abs(self.opening_rad - other.opening_rad)
         d_bis = abs((self.bisector_rad - other.bisector_rad + math.pi) % (2 * math.pi) - math.pi)
         return d_open, d_bis
 
-    def matches(self, other: "Appearance") -> bool:
+    def matches(self, other: Appearance) -> bool:
         d_open, d_bis = self.misfit(other)
         return d_open <= OPENING_TOL_RAD and d_bis <= BISECTOR_TOL_RAD
 

@@ -48,7 +48,8 @@ class WorkObjectSpec:
     def __post_init__(self):
         roles = [p.role for p in self.points[:3]]
         if roles != list(FRAME_ROLES):
-            raise ValueError(f"the first three points must be {', '.join(FRAME_ROLES)}, got {roles}")
+            raise ValueError(f"the first three points must be {', '.join(FRAME_ROLES)}, "
+                             f"got {roles}")
         if any(p.role != "extra" for p in self.points[3:]):
             raise ValueError("points after the first three must have the role 'extra'")
         names = [p.name for p in self.points]
@@ -172,7 +173,7 @@ class CameraCalibration:
         }
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "CameraCalibration":
+    def from_dict(cls, data: dict[str, Any]) -> CameraCalibration:
         """:raises KeyError, ValueError: when ``data`` is not a camera calibration"""
         r = np.asarray(data["flange_R_camera"], dtype=float)
         p = np.asarray(data["flange_p_vtcp"], dtype=float)

@@ -54,7 +54,8 @@ class PaperRun(RunBase):
         self.points: dict[str, np.ndarray] = {}
 
     def _start(self) -> tuple[CalEvent, str]:
-        return CalEvent.START, f"work object {self.wobj.id} ({self.wobj.name}), the paper's procedure"
+        return (CalEvent.START,
+                f"work object {self.wobj.id} ({self.wobj.name}), the paper's procedure")
 
     def _steps(self) -> Mapping[CalState, Step]:
         return {CalState.CAMERA_ORIENTATION: self._step_orientation,
@@ -89,7 +90,7 @@ class PaperRun(RunBase):
                                 tuple(int(v) for v in self.image_size))
         self.result = CalibrationResult(
             work_object=self.wobj.name, base_T_wobj=frame, points_mm=points,
-            residuals_mm={k: 0.0 for k in points}, residual_mm=0.0, uncertainty_mm=float("nan"),
+            residuals_mm=dict.fromkeys(points, 0.0), residual_mm=0.0, uncertainty_mm=float("nan"),
             uncertainty_rad=float("nan"), stats=self.stats, camera_calibration=cal)
         return "three-point frame"
 
@@ -145,7 +146,8 @@ class PaperRun(RunBase):
             for angle in (self.CIRCLE_ANGLE, -self.CIRCLE_ANGLE):
                 self.move_to(self.p0 @ geometry.rotation_about_point(b, axis, angle),
                              "a virtual-TCP rotation")
-                positions.append(self.look("the feature", predicted=positions[0], gate_px=self.ARC_GATE_PX))
+                positions.append(self.look("the feature", predicted=positions[0],
+                                           gate_px=self.ARC_GATE_PX))
                 self.move_to(self.p0, "back to the start")
             try:
                 centre = steps.circumcentre(*positions)
@@ -202,7 +204,8 @@ class PaperRun(RunBase):
         was centred already."""
         first = True
         for _ in range(self.MAX_MOVES_PER_VIEW):
-            e = self.look(f"point {name}", predicted=self.target, gate_px=self.SERVO_GATE_PX) - self.target
+            e = self.look(f"point {name}", predicted=self.target,
+                          gate_px=self.SERVO_GATE_PX) - self.target
             if np.linalg.norm(e) < self.SERVO_TOL_PX:
                 return first
             first = False

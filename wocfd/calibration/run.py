@@ -231,6 +231,7 @@ def predicted_frame(nominal: np.ndarray, cad_points: list[np.ndarray],
         axis = np.cross(v_nom, v_meas)
         s, c = np.linalg.norm(axis), float(v_nom @ v_meas)
         if s > 1e-9:
-            frame[:3, :3] = geometry.axis_angle_to_matrix(axis / s, math.atan2(s, c)) @ frame[:3, :3]
+            turn = geometry.axis_angle_to_matrix(axis / s, math.atan2(s, c))
+            frame[:3, :3] = turn @ frame[:3, :3]
     frame[:3, 3] += p[0] - geometry.transform_points(frame, q[0])
     return frame

@@ -136,7 +136,7 @@ class LocalCamera:
 
     @classmethod
     def from_base_jacobian(cls, base_jacobian: np.ndarray, base_R_flange: np.ndarray,
-                           sight_hint: np.ndarray, depth_mm: float | None) -> "LocalCamera":
+                           sight_hint: np.ndarray, depth_mm: float | None) -> LocalCamera:
         """From step A's J (pixel motion per mm of flange translation, base frame, measured at
         orientation ``base_R_flange``): a fixed point moves by -delta in the flange frame."""
         j_f = -np.asarray(base_jacobian, dtype=float) @ base_R_flange
@@ -147,7 +147,7 @@ class LocalCamera:
 
     @classmethod
     def from_rotation(cls, flange_R_camera: np.ndarray, scale: float,
-                      depth_mm: float | None = None) -> "LocalCamera":
+                      depth_mm: float | None = None) -> LocalCamera:
         """The isotropic model: scale times the camera's x and y axes."""
         return cls(scale * _S @ flange_R_camera.T, flange_R_camera[:, 2].copy(), depth_mm)
 

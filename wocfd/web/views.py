@@ -28,7 +28,8 @@ def status_doc(status: Status, *, robot_error: str, camera_error: str, web_actio
     elif status.state == "DONE":
         machine_state = CalState.DONE.value
     elif status.state == "ERROR":
-        machine_state = (CalState.ABORTED if status.code == ErrorCode.ABORTED else CalState.FAILED).value
+        machine_state = (CalState.ABORTED if status.code == ErrorCode.ABORTED
+                         else CalState.FAILED).value
     else:
         machine_state = CalState.IDLE.value
     return {"state": status.state, "verb": status.verb, "work_object": status.wobj or None,
