@@ -10,3 +10,9 @@ def _clear_sim_worlds():
     clear_worlds()
     yield
     clear_worlds()
+
+
+def pytest_addoption(parser):
+    parser.addoption("--regen-golden", action="store_true", default=False,
+                     help="rewrite tests/data/protocol/*.txt with the replies the command port "
+                          "gives now (test_protocol_golden.py); review the diff")
