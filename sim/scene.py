@@ -308,16 +308,35 @@ class Scene:
 
 # --- reading ---------------------------------------------------------------------------------
 
+def bundled_scenes() -> list[str]:
+    """The names of the scenes shipped with wocfd (``default``, ``paper-table2``, ...)."""
+    folder = resources.files("wocfd.sim") / "scenes"
+    return sorted(p.name[:-len(".yaml")] for p in folder.iterdir() if p.name.endswith(".yaml"))
+
+
+def scene_file(path) -> str:
+    """The file a scene argument names: a path as given, or, for a bare name (no path
+    separator) that is no file here, the bundled scene of that name: ``paper-table2`` and
+    ``paper-table2.yaml`` are ``sim/scenes/paper-table2.yaml`` from any directory."""
+    text = str(path)
+    if "/" in text or "\\" in text or Path(text).exists():
+        return text
+    name = text if text.endswith(".yaml") else f"{text}.yaml"
+    bundled = resources.files("wocfd.sim") / "scenes" / name
+    return str(bundled) if bundled.is_file() else text
+
+
 def load_scene(path) -> Scene:
-    """Read and check a scene file.
+    """Read and check a scene file; a bare name is a bundled scene (:func:`scene_file`).
 
     :raises ConfigError: unreadable file, invalid YAML, or any schema violation
     """
-    path = str(path)
+    path = scene_file(path)
     try:
         text = Path(path).read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as err:
-        raise ConfigError(path, "(file)", f"cannot read the scene file: {err}") from err
+        hint = "" if "/" in path else f" (bundled scenes: {', '.join(bundled_scenes())})"
+        raise ConfigError(path, "(file)", f"cannot read the scene file: {err}{hint}") from err
     try:
         mapping = yaml.safe_load(text)
     except yaml.YAMLError as err:

@@ -49,7 +49,7 @@ from wocfd.plugins import RobotFault, RobotState
 from wocfd.safety import MotionSpeed
 
 from . import kinematics
-from .scene import Scene, SceneCamera, default_scene, load_scene
+from .scene import Scene, SceneCamera, default_scene, load_scene, scene_file
 
 #: the child generators of SeedSequence(scene.seed), in this order (version 1 used the first two)
 _STREAMS = ("robot", "image", "kinematics", "vibration", "drift", "lighting")
@@ -583,7 +583,8 @@ def open_world(name: str, scene_path: str | None = None) -> SimWorld:
             return create_world(name, scene)
         if scene_path is not None:
             have = world.scene.source
-            if not Path(have).exists() or Path(have).resolve() != Path(scene_path).resolve():
+            wanted = Path(scene_file(scene_path))
+            if not Path(have).exists() or Path(have).resolve() != wanted.resolve():
                 raise ValueError(f"simulated world {name!r} already runs scene {have}, not "
                                  f"{scene_path}; name another world")
         return world

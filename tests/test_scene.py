@@ -293,3 +293,18 @@ def test_a_free_robot_may_start_anywhere():
     m = edit("robot.model", "free")
     m["robot"]["start"] = {"xyz": [2000.0, 0.0, 0.0], "rpy_deg": [0, 0, 0]}
     assert parse_scene(m, "x.yaml").robot.model == "free"
+
+
+def test_a_bare_name_is_a_bundled_scene_from_any_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for name in ("paper-table2", "paper-table2.yaml"):
+        scene = load_scene(name)
+        assert scene.name == "paper-table2" and Path(scene.source).samefile(PAPER)
+    (tmp_path / "paper-table2.yaml").write_text(PAPER.read_text().replace("seed: 2020", "seed: 7"))
+    assert load_scene("paper-table2.yaml").seed == 7          # a file here wins
+    with pytest.raises(ConfigError, match=r"nope: \(file\): cannot read .*bundled scenes: "
+                                          r"default, paper-table2"):
+        load_scene("nope")
+    with pytest.raises(ConfigError, match="cannot read") as err:
+        load_scene("./paper-table2-missing.yaml")              # a path is never a bundled name
+    assert "bundled" not in str(err.value)

@@ -85,7 +85,7 @@ def sim_config(scene_path: str | None, state_dir: Path) -> Config:
     scene = load_scene(scene_path) if scene_path else default_scene()
     block = {"driver": "sim", "world": "serve"}
     if scene_path:
-        block["scene"] = str(Path(scene_path).resolve())
+        block["scene"] = str(Path(scene.source).resolve())   # the worker's directory may differ
     spec = scene.work_object_spec(id=1)
     return Config(source=f"--sim {scene_path or '(default scene)'}", robot=dict(block),
                   camera=dict(block), work_objects={spec.id: spec}, state_dir=state_dir)
