@@ -1,6 +1,6 @@
 # wocfd against a simulated cell whose robot is an ITRI 7A6 under RAS (docs/itri7a6.md).
 # Start the cell first (one process, foreground; it prints the camera stream URL):
-#   wocfd sim-cell itri7a6 --scene sim/scenes/paper-table2.yaml --host 127.0.0.7 --port 4000
+#   wocfd sim-cell itri7a6 --scene paper-table2 --host 127.0.0.7 --port 4000
 # then:  wocfd calibrate --config examples/itri7a6-sim-cell.yaml --json
 # Same format as /etc/wocfd/wocfd.yaml (systemd/wocfd.yaml is the commented reference).
 

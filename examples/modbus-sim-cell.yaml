@@ -1,6 +1,6 @@
 # wocfd against a simulated cell whose robot is a Modbus/TCP controller (docs/modbus.md).
 # Start the cell first (one process, foreground; it prints the camera stream URL):
-#   wocfd sim-cell modbus --scene sim/scenes/paper-table2.yaml --host 127.0.0.6 --port 1502
+#   wocfd sim-cell modbus --scene paper-table2 --host 127.0.0.6 --port 1502
 # then:  wocfd calibrate --config examples/modbus-sim-cell.yaml --json
 # Same format as /etc/wocfd/wocfd.yaml (systemd/wocfd.yaml is the commented reference).
 

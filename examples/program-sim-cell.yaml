@@ -1,6 +1,6 @@
 # A cell whose robot program moves (docs/program.md), against the simulated robot program:
 #
-#   python -m wocfd.sim.robot_program --convention ABB --scene sim/scenes/paper-table2.yaml \
+#   python -m wocfd.sim.robot_program --convention ABB --scene paper-table2 \
 #       --time-scale 10
 #   wocfd serve --config examples/program-sim-cell.yaml
 #

@@ -1,6 +1,6 @@
 # A simulated UR cell on loopback, in the daemon's config format (reference: docs/config.md).
 #
-#   wocfd sim-cell ur --scene scenes/paper-table2.yaml --host 127.0.0.5 --time-scale 10
+#   wocfd sim-cell ur --scene paper-table2 --host 127.0.0.5 --time-scale 10
 #   wocfd calibrate --config examples/ur-sim-cell.yaml --json
 #
 # The robot is driven through the real ur_rtde library against the UR controller emulator

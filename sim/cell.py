@@ -4,7 +4,7 @@ One process runs a scene's world, one controller emulator moving its robot (``ur
 or ``itri7a6``) and the camera's view as an MJPEG stream, so that ``wocfd calibrate`` and
 ``wocfd serve`` can run against it exactly as against a real cell (``examples/*-sim-cell.yaml``)::
 
-    wocfd sim-cell ur --scene scenes/paper-table2.yaml --host 127.0.0.5 --time-scale 10
+    wocfd sim-cell ur --scene paper-table2 --host 127.0.0.5 --time-scale 10
 
 Emulators plug in through :data:`EMULATORS`: a kind maps to ``module:function`` and a default
 port; the function is called as ``start(world, host, port, options)`` and returns a handle with

@@ -7,7 +7,7 @@ to the robot-program port, ``HELLO``, start the calibration with ``CAL`` on the 
 then ``NEXT`` / ``MOVE`` / ``WAIT`` until ``DONE`` or ``FAIL``, and read the frame with
 ``FRAME``::
 
-    python -m wocfd.sim.robot_program --convention KUKA --scene sim/scenes/paper-table2.yaml \\
+    python -m wocfd.sim.robot_program --convention KUKA --scene paper-table2 \\
         --command 127.0.0.1:5020 --program 127.0.0.1:5021 --stream-port 8080
 
 Written from ``docs/program.md`` alone, with its own small convention formulas (so that a
