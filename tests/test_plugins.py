@@ -196,6 +196,18 @@ def test_a_missing_vendor_library_names_the_extra_to_install(monkeypatch, name, 
            f"pip install 'wocfd[{extra}]'" in str(err.value)
 
 
+def test_a_face_without_its_library_names_the_extra_to_install(monkeypatch):
+    from wocfd.faces import load_face
+    for loaded in [m for m in sys.modules if m == "asyncua" or m.startswith("asyncua.")]:
+        monkeypatch.delitem(sys.modules, loaded)
+    monkeypatch.setitem(sys.modules, "asyncua", None)
+    monkeypatch.delitem(sys.modules, "wocfd.drivers.opcua_face", raising=False)
+    with pytest.raises(DriverUnavailableError) as err:
+        load_face("opcua")
+    assert "needs asyncua (module asyncua), which is not installed: pip install 'wocfd[opcua]'" \
+        in str(err.value)
+
+
 def test_plugin_options_are_typed_and_named_in_errors():
     options = {"driver": "sim", "world": "w", "settle_s": 1}
     robot = create_plugin(ROBOT_GROUP, options, file="cell.yaml", key="robot")

@@ -26,6 +26,7 @@ from importlib import metadata
 from typing import Any, Protocol
 
 from .errors import ConfigError, DriverNotFoundError, DriverUnavailableError
+from .plugins import missing_module_hint
 from .server import Backend, JobView
 
 log = logging.getLogger(__name__)
@@ -154,7 +155,10 @@ def load_face(section: str) -> type[Face]:
         raise DriverNotFoundError(f"no face named {name!r} is installed")
     try:
         cls = matches[0].load()
-    except Exception as err:  # an extra that is not installed, or a broken plugin
+    except ModuleNotFoundError as err:  # an extra that is not installed
+        raise DriverUnavailableError(f"face {name!r} ({matches[0].value}) needs "
+                                     f"{missing_module_hint(err)}") from err
+    except Exception as err:  # a broken plugin
         raise DriverUnavailableError(f"face {name!r} ({matches[0].value}) failed to import: "
                                      f"{type(err).__name__}: {err}") from err
     if not (isinstance(cls, type) and issubclass(cls, Face)):

@@ -38,7 +38,8 @@ INJECTED_ARGUMENTS = frozenset({"clock", "limits"})
 #: vendor module -> (its distribution, the extra of pyproject.toml that installs it)
 VENDOR_LIBRARIES = {"rtde_control": ("ur-rtde", "ur"), "rtde_receive": ("ur-rtde", "ur"),
                     "rtde_io": ("ur-rtde", "ur"), "dashboard_client": ("ur-rtde", "ur"),
-                    "pymodbus": ("pymodbus", "modbus"), "serial": ("pyserial", "serial")}
+                    "pymodbus": ("pymodbus", "modbus"), "serial": ("pyserial", "serial"),
+                    "asyncua": ("asyncua", "opcua")}
 
 
 # --- robot -----------------------------------------------------------------------------------
