@@ -26,9 +26,7 @@ VENDOR_MODULES = ("ur_rtde", "rtde_control", "rtde_receive", "rtde_io", "dashboa
                   "script_client", "pymodbus", "serial", "asyncua")
 
 #: importer -> imported, tolerated until the emulators are written from docs/ alone (issue 8)
-KNOWN_SIM_TO_DRIVERS: set[tuple[str, str]] = {
-    ("wocfd.sim.itri_emulator", "wocfd.drivers.itri7a6"),   # RasDialect
-}
+KNOWN_SIM_TO_DRIVERS: set[tuple[str, str]] = set()
 
 #: import cycles tolerated until their fix lands (none left: calibration/run.py broke the last)
 KNOWN_CYCLES: set[frozenset[str]] = set()
