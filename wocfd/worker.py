@@ -32,6 +32,7 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 from . import __version__, geometry, preview
+from .calibration.engine import calibrate
 from .config import Config
 from .errors import CalibrationAborted, CommandError, ErrorCode, WocfdError
 from .logs import setup_logging
@@ -72,14 +73,6 @@ def _drawer():
             log.debug("draw_detection failed: %s", err)
             return image
     return draw
-
-
-def _engine():
-    try:
-        from .calibration.engine import calibrate
-    except ImportError as err:
-        raise CommandError(ErrorCode.INTERNAL, "calibration engine not installed") from err
-    return calibrate
 
 
 @dataclasses.dataclass
@@ -439,7 +432,6 @@ class DeviceWorker:
                                **outcome.get("verify", {})})
 
     def calibrate(self, job: WorkerJob, config: Config, spec, observer) -> dict:
-        engine = _engine()
         identity = camera_identity(dict(config.robot), dict(config.camera))
         cached = job.camera_calibration   # VERIFY's preconditions: checked by the daemon
         if job.verb == "VERIFY":
@@ -450,10 +442,10 @@ class DeviceWorker:
         if job.abort.is_set():
             raise CalibrationAborted("START", job.abort_reason or "aborted")
         observer.audit.note("replay", replay_inputs(spec, config.calibration, cached))
-        result = engine(RecordingRobot(self.robot, observer.audit), self.camera, spec,
-                        config.calibration, camera_calibration=cached, observer=observer,
-                        abort=job.abort,
-                        camera_moved="fail" if job.verb == "VERIFY" else "recalibrate")
+        result = calibrate(RecordingRobot(self.robot, observer.audit), self.camera, spec,
+                           config.calibration, camera_calibration=cached, observer=observer,
+                           abort=job.abort,
+                           camera_moved="fail" if job.verb == "VERIFY" else "recalibrate")
         summary = result.to_dict()
         if job.verb == "VERIFY":
             drift_mm, drift_rad = geometry.frame_error(result.base_T_wobj,
