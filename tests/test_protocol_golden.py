@@ -24,12 +24,11 @@ from __future__ import annotations
 
 import asyncio
 import codecs
-from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import pytest
 
+from server_helpers import Stored
 from wocfd import geometry
 from wocfd.errors import CommandError, ErrorCode, StoreError
 from wocfd.server import CommandProcessor, JobView, LineSplitter, Status
@@ -37,16 +36,6 @@ from wocfd.server import CommandProcessor, JobView, LineSplitter, Status
 GOLDEN = Path(__file__).parent / "data" / "protocol"
 TRANSCRIPTS = sorted(GOLDEN.glob("*.txt"))
 ARROW = " -> "
-
-
-@dataclass
-class Stored:
-    base_T_wobj: np.ndarray
-    work_object: int
-    time_utc: str = "2026-12-20T13:20:00.123+00:00"
-    details: dict = field(default_factory=lambda: {
-        "uncertainty_mm": 0.0784, "uncertainty_deg": 0.05123, "residual_mm": 0.0,
-        "points_mm": {"origin": [0, 0, 0], "x_axis": [1, 0, 0], "xy_plane": [0, 1, 0]}})
 
 
 class TranscriptBackend:

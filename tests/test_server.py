@@ -4,12 +4,12 @@ test_daemon.py, as a subprocess with the real engine and the simulator)."""
 import asyncio
 import math
 import re
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from server_helpers import Stored
 from urscript import socket_read_ascii_float
 from wocfd import geometry
 from wocfd.errors import CommandError, ErrorCode, StoreError
@@ -142,16 +142,6 @@ def test_the_urscript_model_fails_like_the_manual_says():
 
 
 # --- the processor ---------------------------------------------------------------------------
-
-@dataclass
-class Stored:
-    base_T_wobj: np.ndarray
-    work_object: int = 1
-    time_utc: str = "2026-12-20T13:20:00.123+00:00"
-    details: dict = field(default_factory=lambda: {
-        "uncertainty_mm": 0.0784, "uncertainty_deg": 0.05123, "residual_mm": 0.0,
-        "points_mm": {"origin": [0, 0, 0], "x_axis": [1, 0, 0], "xy_plane": [0, 1, 0]}})
-
 
 class ScriptedBackend:
     """Answers as the daemon would; jobs finish when the test says so."""
