@@ -184,6 +184,11 @@ class RasController:
                        d.verb("set_ptp_speed"): self._set_ptp_speed, d.verb("stop"): self._stop}
         self._queries = {d.verb("get_pose"), d.verb("get_joints"), d.verb("get_run_status")}
 
+    @property
+    def moving(self) -> bool:
+        """A motion is playing."""
+        return self._motion is not None
+
     def _flag(self, name: str) -> bool:
         return bool(getattr(getattr(self.world, "faults", None), name, False))
 

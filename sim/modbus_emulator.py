@@ -290,6 +290,11 @@ class ModbusEmulator:
                                         daemon=True)
 
     @property
+    def moving(self) -> bool:
+        """A motion is playing."""
+        return self._motion is not None
+
+    @property
     def writes(self) -> int:
         """Write requests (FC6, FC16) received so far."""
         return self.requests[6] + self.requests[16]

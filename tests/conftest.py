@@ -1,8 +1,10 @@
-"""Shared fixtures: every test starts with an empty registry of simulated worlds."""
+"""Shared fixtures: every test starts with an empty registry of simulated worlds; ``world`` is a
+fresh world of the default scene (what the emulator tests move)."""
 
 import pytest
 
-from wocfd.sim.world import clear_worlds
+from wocfd.sim.scene import default_scene
+from wocfd.sim.world import SimWorld, clear_worlds
 
 
 @pytest.fixture(autouse=True)
@@ -10,3 +12,8 @@ def _clear_sim_worlds():
     clear_worlds()
     yield
     clear_worlds()
+
+
+@pytest.fixture
+def world():
+    return SimWorld(default_scene())

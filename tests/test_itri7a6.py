@@ -3,20 +3,18 @@
 
 import math
 import socket
-import threading
-import time
 from dataclasses import fields
 
 import numpy as np
 import pytest
+from driver_helpers import emulator_fixture, offset, robot_fixture
 
 from wocfd import geometry
 from wocfd.drivers.itri7a6 import (ControllerRefusal, Itri7a6Robot, RasDialect, RasLink,
                                    dialect_from_mapping, parse_numbers, resolve_client_ip)
-from wocfd.errors import (ConfigError, ConnectionLostError, DriverOperationError,
-                          DriverTimeoutError, LimitViolation, ProtocolError, RobotFaultError,
-                          UnreachableError)
-from wocfd.plugins import ROBOT_GROUP, RobotFault, create_plugin
+from wocfd.errors import (ConfigError, ConnectionLostError, DriverTimeoutError, LimitViolation,
+                          ProtocolError, UnreachableError)
+from wocfd.plugins import ROBOT_GROUP, create_plugin
 from wocfd.safety import MotionSpeed, SafetyLimits
 from wocfd.sim import itri_emulator
 from wocfd.sim.scene import default_scene
@@ -102,20 +100,11 @@ def test_framing_over_pyserial_loop_url():
 
 # --- against the emulator ------------------------------------------------------------------
 
-@pytest.fixture
-def world():
-    return SimWorld(default_scene())
-
-
 def start(world, time_scale=20.0, **options):
     return itri_emulator.start(world, HOST, 0, {"time_scale": time_scale, **options})
 
 
-@pytest.fixture
-def emulator(world):
-    emu = start(world)
-    yield emu
-    emu.close()
+emulator = emulator_fixture(start)
 
 
 def robot_for(emu, **options):
@@ -124,12 +113,7 @@ def robot_for(emu, **options):
     return Itri7a6Robot(url=emu.url, **options)
 
 
-@pytest.fixture
-def robot(emulator):
-    r = robot_for(emulator)
-    r.connect()
-    yield r
-    r.close()
+robot = robot_fixture(robot_for)
 
 
 @pytest.fixture(scope="module")
@@ -143,12 +127,6 @@ def cell():
     yield world, emu, r
     r.close()
     emu.close()
-
-
-def offset(pose, dx=0.0, dy=0.0, dz=0.0):
-    out = np.array(pose, dtype=float)
-    out[:3, 3] += (dx, dy, dz)
-    return out
 
 
 def verbs(emu):
@@ -219,17 +197,6 @@ def test_line_speed_is_capped_and_set_only_when_it_changes(emulator):
         assert verbs(emulator).count("SETLINESPEED") == before
 
 
-def test_stop_from_another_thread_halts_mid_move(world):
-    with start(world, time_scale=1.0) as emu, robot_for(emu) as r:
-        start_pose = r.flange_pose()
-        target = offset(start_pose, dx=150.0)
-        threading.Timer(0.3, r.stop).start()
-        with pytest.raises(DriverOperationError, match="from the target"):
-            r.move_linear(target, SLOW)
-        assert start_pose[0, 3] < world.reported_pose()[0, 3] < target[0, 3]
-        assert not r.state().moving
-
-
 def test_unreachable_target_is_reported_by_the_controller(emulator):
     with robot_for(emulator, limits=SafetyLimits(max_step_mm=600.0)) as r:
         with pytest.raises(UnreachableError, match="ERR,3,"):
@@ -237,52 +204,11 @@ def test_unreachable_target_is_reported_by_the_controller(emulator):
         r.move_linear(offset(r.flange_pose(), dx=10.0))
 
 
-@pytest.mark.parametrize("switch, fault", [
-    ("protective_stop", RobotFault.PROTECTIVE_STOP),
-    ("emergency_stop", RobotFault.EMERGENCY_STOP),
-    ("program_stopped", RobotFault.PROGRAM_STOPPED),
-])
-def test_faults_show_in_state_and_refuse_moves(cell, switch, fault):
-    world, emulator, robot = cell
-    setattr(world.faults, switch, True)
-    try:
-        st = robot.state()
-        assert st.fault is fault
-        movl = verbs(emulator).count("MOVL")
-        with pytest.raises(RobotFaultError, match=fault.value):
-            robot.move_linear(offset(st.base_T_flange, dx=5.0))
-        assert verbs(emulator).count("MOVL") == movl
-    finally:
-        setattr(world.faults, switch, False)
-    robot.move_linear(offset(robot.flange_pose(), dx=5.0))
-
-
-def test_protective_stop_mid_move(world):
-    with start(world, time_scale=1.0) as emu, robot_for(emu) as r:
-        target = offset(r.flange_pose(), dy=150.0)
-        threading.Timer(0.3, setattr, (world.faults, "protective_stop", True)).start()
-        t0 = time.monotonic()
-        with pytest.raises(RobotFaultError, match="protective stop"):
-            r.move_linear(target, SLOW)
-        assert time.monotonic() - t0 < 1.5
-        assert world.reported_pose()[1, 3] < target[1, 3]
-
-
 def test_wrong_client_ip_times_out_with_a_hint(emulator):
     r = robot_for(emulator, client_ip="10.1.2.3")
     with pytest.raises(DriverTimeoutError, match="client_ip"):
         r.connect()
     assert not r.connected
-
-
-def test_unresponsive_controller_times_out_and_recovers(robot, emulator):
-    emulator.faults.unresponsive = True
-    t0 = time.monotonic()
-    with pytest.raises(DriverTimeoutError, match="no reply"):
-        robot.flange_pose()
-    assert time.monotonic() - t0 < 2.0
-    emulator.faults.unresponsive = False
-    robot.flange_pose()
 
 
 def test_reconnect_after_server_restart_sets_speeds_again(world):
@@ -301,45 +227,6 @@ def test_reconnect_after_server_restart_sets_speeds_again(world):
     finally:
         r.close()
         emu.close()
-
-
-def test_no_auto_reconnect_stays_lost(emulator):
-    with robot_for(emulator, auto_reconnect=False) as r:
-        emulator.drop_connections()
-        time.sleep(0.05)
-        for _ in range(2):
-            with pytest.raises(ConnectionLostError):
-                r.flange_pose()
-
-
-@pytest.mark.parametrize("loss", ["closed", "unresponsive"])
-def test_connection_lost_mid_move_fails_in_bounded_time(world, loss):
-    emu = start(world, time_scale=1.0)
-    r = robot_for(emu)
-    r.connect()
-    try:
-        target = offset(r.flange_pose(), dx=150.0)
-        cut = emu.close if loss == "closed" else (
-            lambda: setattr(emu.faults, "unresponsive", True))
-        threading.Timer(0.3, cut).start()
-        t0 = time.monotonic()
-        with pytest.raises((ConnectionLostError, DriverTimeoutError)):
-            r.move_linear(target, SLOW)
-        assert time.monotonic() - t0 < 0.3 + 3 * r.timeout_s + 1.0
-    finally:
-        r.close()
-        emu.close()
-
-
-def test_refused_connection():
-    with socket.socket() as s:
-        s.bind((HOST, 0))
-        port = s.getsockname()[1]
-    r = Itri7a6Robot(url=f"socket://{HOST}:{port}", timeout_s=0.3)
-    t0 = time.monotonic()
-    with pytest.raises(ConnectionLostError, match="cannot connect"):
-        r.connect()
-    assert time.monotonic() - t0 < 1.0 and not r.connected
 
 
 @pytest.mark.parametrize("target_of", [

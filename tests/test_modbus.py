@@ -3,8 +3,6 @@ server, loopback, ephemeral ports), plus the register map's encodings."""
 
 import inspect
 import math
-import socket
-import threading
 import time
 from dataclasses import fields
 
@@ -13,18 +11,16 @@ import pytest
 from pymodbus.client import ModbusTcpClient
 
 from polling import wait_for
+from driver_helpers import emulator_fixture, offset, robot_fixture
 
 from wocfd import geometry
 from wocfd.drivers.modbus import (Command, ControllerError, Heartbeat, HeartbeatMonitor,
                                   ModbusMap, ModbusRobot, StatusBit, next_sequence)
 from wocfd.errors import (ConfigError, ConnectionLostError, DriverOperationError,
-                          DriverTimeoutError, LimitViolation, ProtocolError, RobotFaultError,
-                          UnreachableError)
+                          LimitViolation, ProtocolError, RobotFaultError, UnreachableError)
 from wocfd.plugins import ROBOT_GROUP, RobotFault, create_plugin
 from wocfd.safety import MotionSpeed, SafetyLimits
 from wocfd.sim import modbus_emulator
-from wocfd.sim.scene import default_scene
-from wocfd.sim.world import SimWorld
 
 HOST = "127.0.0.1"
 SLOW = MotionSpeed(100.0, math.radians(30.0))
@@ -143,20 +139,11 @@ def test_create_plugin_through_the_entry_point():
 
 # --- against the emulator ------------------------------------------------------------------
 
-@pytest.fixture
-def world():
-    return SimWorld(default_scene())
-
-
 def start(world, time_scale=20.0, **options):
     return modbus_emulator.start(world, HOST, 0, {"time_scale": time_scale, **options})
 
 
-@pytest.fixture
-def emulator(world):
-    emu = start(world)
-    yield emu
-    emu.close()
+emulator = emulator_fixture(start)
 
 
 def robot_for(emu, **options):
@@ -165,18 +152,7 @@ def robot_for(emu, **options):
     return ModbusRobot(host=HOST, port=emu.port, timeout_s=0.3, **{**emu_map, **options})
 
 
-@pytest.fixture
-def robot(emulator):
-    r = robot_for(emulator)
-    r.connect()
-    yield r
-    r.close()
-
-
-def offset(pose, dx=0.0, dy=0.0, dz=0.0):
-    out = np.array(pose, dtype=float)
-    out[:3, 3] += (dx, dy, dz)
-    return out
+robot = robot_fixture(robot_for)
 
 
 def test_connect_and_read_pose(robot, world):
@@ -220,53 +196,12 @@ def test_encodings_end_to_end(world, options):
             assert dist_mm < tol_mm and dist_rad < tol_rad
 
 
-def test_stop_from_another_thread_halts_mid_move(world):
-    with start(world, time_scale=1.0) as emu, robot_for(emu) as r:
-        start_pose = r.flange_pose()
-        target = offset(start_pose, dx=150.0)
-        threading.Timer(0.3, r.stop).start()
-        with pytest.raises(DriverOperationError, match="interrupted"):
-            r.move_linear(target, SLOW)
-        x = world.reported_pose()[0, 3]
-        assert start_pose[0, 3] < x < target[0, 3]
-        assert not r.state().moving
-
-
 def test_unreachable_target_is_reported_by_the_controller(world, emulator):
     with robot_for(emulator, limits=SafetyLimits(max_step_mm=600.0)) as r:
         with pytest.raises(UnreachableError, match="out of reach"):
             r.move_linear(offset(r.flange_pose(), dz=330.0))
         assert r.state().fault is None       # a refused move is not a fault
         r.move_linear(offset(r.flange_pose(), dx=10.0))
-
-
-@pytest.mark.parametrize("switch, fault", [
-    ("protective_stop", RobotFault.PROTECTIVE_STOP),
-    ("emergency_stop", RobotFault.EMERGENCY_STOP),
-    ("program_stopped", RobotFault.PROGRAM_STOPPED),
-])
-def test_faults_show_in_state_and_refuse_moves(robot, world, emulator, switch, fault):
-    setattr(world.faults, switch, True)
-    time.sleep(0.05)
-    assert robot.state().fault is fault
-    writes = emulator.writes
-    with pytest.raises(RobotFaultError, match=fault.value):
-        robot.move_linear(offset(robot.state().base_T_flange, dx=5.0))
-    assert emulator.writes == writes
-    setattr(world.faults, switch, False)
-    time.sleep(0.05)
-    robot.move_linear(offset(robot.state().base_T_flange, dx=5.0))
-
-
-def test_protective_stop_mid_move(world):
-    with start(world, time_scale=1.0) as emu, robot_for(emu) as r:
-        target = offset(r.flange_pose(), dy=150.0)
-        threading.Timer(0.3, setattr, (world.faults, "protective_stop", True)).start()
-        t0 = time.monotonic()
-        with pytest.raises(RobotFaultError, match="protective stop"):
-            r.move_linear(target, SLOW)
-        assert time.monotonic() - t0 < 1.5
-        assert world.reported_pose()[1, 3] < target[1, 3]
 
 
 def test_frozen_heartbeat_is_a_fault_and_nothing_is_sent(emulator):
@@ -343,79 +278,12 @@ def test_emulator_refuses_writes_to_status_and_unknown_commands(emulator):
         client.close()
 
 
-def test_unresponsive_controller_times_out_and_recovers(robot, emulator):
-    emulator.faults.unresponsive = True
-    t0 = time.monotonic()
-    with pytest.raises(DriverTimeoutError, match="no reply"):
-        robot.flange_pose()
-    assert time.monotonic() - t0 < 2.0
-    emulator.faults.unresponsive = False
-    robot.flange_pose()   # reconnected on demand
-
-
-def test_reconnect_after_server_restart(world):
-    emu = start(world)
-    port = emu.port
-    r = robot_for(emu)
-    r.connect()
-    try:
-        r.move_linear(offset(r.flange_pose(), dx=10.0), SLOW)
-        emu.close()
-        with pytest.raises(ConnectionLostError):
-            r.flange_pose()
-        emu = modbus_emulator.start(world, HOST, port, {"time_scale": 20.0})
-        r.move_linear(offset(r.flange_pose(), dx=10.0), SLOW)   # seq re-read from the new one
-        assert world.moves == 2
-    finally:
-        r.close()
-        emu.close()
-
-
 def test_connection_dropped_by_controller(robot, emulator):
     emulator.drop_connections()
     time.sleep(0.05)
     with pytest.raises(ConnectionLostError):
         robot.flange_pose()
     robot.flange_pose()
-
-
-def test_no_auto_reconnect_stays_lost(emulator):
-    with robot_for(emulator, auto_reconnect=False) as r:
-        emulator.drop_connections()
-        time.sleep(0.05)
-        for _ in range(2):
-            with pytest.raises(ConnectionLostError):
-                r.flange_pose()
-
-
-@pytest.mark.parametrize("loss", ["closed", "unresponsive"])
-def test_connection_lost_mid_move_fails_in_bounded_time(world, loss):
-    emu = start(world, time_scale=1.0)
-    r = robot_for(emu)
-    r.connect()
-    try:
-        target = offset(r.flange_pose(), dx=150.0)
-        cut = emu.close if loss == "closed" else (
-            lambda: setattr(emu.faults, "unresponsive", True))
-        threading.Timer(0.3, cut).start()
-        t0 = time.monotonic()
-        with pytest.raises((ConnectionLostError, DriverTimeoutError)):
-            r.move_linear(target, SLOW)
-        assert time.monotonic() - t0 < 0.3 + 3 * r.timeout_s + 1.0
-    finally:
-        r.close()
-        emu.close()
-
-
-def test_refused_connection():
-    with socket.socket() as s:   # a port that was free a moment ago
-        s.bind((HOST, 0))
-        port = s.getsockname()[1]
-    r = ModbusRobot(host=HOST, port=port, timeout_s=0.3)
-    t0 = time.monotonic()
-    with pytest.raises(ConnectionLostError, match="cannot connect"):
-        r.connect()
-    assert time.monotonic() - t0 < 1.0 and not r.connected
 
 
 @pytest.mark.parametrize("target_of", [

@@ -15,6 +15,7 @@ class SimTarget(ContractTarget):
     repeatability_mm = 1e-9          # the reported pose is the commanded one
     repeatability_rad = 1e-12
     wall_time_motion = False         # in-process moves complete at once in world time
+    resumes_after_faults = True
     faults = frozenset({"protective_stop", "emergency_stop", "program_stopped",
                         "connection_lost"})
 

@@ -9,6 +9,7 @@ import pytest
 from target_base import ContractTarget
 from wocfd.drivers.stream import StreamCamera
 from wocfd.drivers.ur import UrRobot
+from wocfd.errors import ConnectionLostError, RobotFaultError
 from wocfd.sim.cell import SimCellProcess
 from wocfd.sim.ur.control import UrEmulatorProcess
 
@@ -22,7 +23,11 @@ class UrTarget(ContractTarget):
     repeatability_mm = 1e-6          # the controller reports the commanded pose (m, rotvec)
     repeatability_rad = 1e-9
     faults = frozenset({"protective_stop", "emergency_stop", "program_stopped",
-                        "connection_lost"})
+                        "connection_lost", "controller_gone"})
+
+    #: the driver reports a closed RTDE connection as a fault of the robot
+    lost_errors = (ConnectionLostError, RobotFaultError)
+    streams_state = True
 
     def __init__(self, emulator: UrEmulatorProcess):
         self.emulator = emulator
@@ -38,6 +43,8 @@ class UrTarget(ContractTarget):
         if name == "connection_lost":
             # the harder case: sockets stay open, nothing answers (a pulled cable, no RST)
             self.control.fault("controller_lost", on, "freeze")
+        elif name == "controller_gone":
+            self.control.fault("controller_lost", on, "drop")   # connections closed, refused
         else:
             self.control.fault(name, on)
 

@@ -6,6 +6,7 @@ how fast anything is (docs/benchmarks.md has the numbers).
 """
 
 import math
+import re
 import threading
 import time
 
@@ -13,8 +14,8 @@ import numpy as np
 import pytest
 
 from wocfd import geometry
-from wocfd.errors import (DriverOperationError, DriverTimeoutError, LimitViolation,
-                          RobotFaultError, StaleStateError)
+from wocfd.errors import (ConnectionLostError, DriverOperationError, DriverTimeoutError,
+                          LimitViolation, RobotFaultError, StaleStateError)
 from wocfd.plugins import RobotFault
 from wocfd.safety import MotionSpeed
 
@@ -116,9 +117,11 @@ def test_stop_interrupts_a_move(contract, robot):
     requires(contract, "wall_time_motion")
     start = robot.flange_pose()
     target = moved(start, dy=100.0)
-    threading.Timer(0.3, robot.stop).start()
+    timer = in_a_while(0.3, robot.stop)
     result, elapsed = run_bounded(lambda: robot.move_linear(target, contract.slow_speed))
+    timer.cancel()
     assert isinstance(result, DriverOperationError), result
+    assert re.search(contract.stopped_match, str(result)), result
     assert elapsed < BOUND_S
     here = robot.flange_pose()
     assert 0.5 < here[1, 3] - start[1, 3] < 99.5       # stopped on the way
@@ -145,31 +148,52 @@ def test_a_fault_is_reported_and_refuses_motion_without_sending(contract, robot,
     with pytest.raises(RobotFaultError, match=reported.value):
         robot.flange_pose()
     before = contract.received()
-    with pytest.raises(RobotFaultError):
+    with pytest.raises(RobotFaultError, match=reported.value):
         robot.move_linear(target)
     assert contract.received() == before
+    if contract.resumes_after_faults:
+        contract.set_fault(fault, False)
+        while robot.state().fault is not None:
+            assert time.monotonic() < deadline, "the fault never cleared in the state"
+            time.sleep(0.01)
+        assert close_to(robot.move_linear(target), target, contract)
+
+
+def in_a_while(seconds, fn, *args):
+    """``fn(*args)`` on a timer thread; cancel the returned timer when the test is done
+    with it, so that it cannot fire into the next test."""
+    timer = threading.Timer(seconds, fn, args)
+    timer.start()
+    return timer
 
 
 def test_protective_stop_during_a_move(contract, robot):
     requires(contract, "protective_stop", "wall_time_motion")
     start = robot.flange_pose()
-    threading.Timer(0.3, contract.set_fault, ("protective_stop",)).start()
+    timer = in_a_while(0.3, contract.set_fault, "protective_stop")
     result, elapsed = run_bounded(lambda: robot.move_linear(moved(start, dy=100.0),
                                                             contract.slow_speed))
+    timer.cancel()
     assert isinstance(result, RobotFaultError), result
     assert "protective stop" in str(result)
-    assert elapsed < BOUND_S
+    assert elapsed < contract.fault_bound_s
     assert robot.state().fault == RobotFault.PROTECTIVE_STOP
+    assert contract.controller_pose()[1, 3] - start[1, 3] < 99.5     # halted on the way
 
 
-def test_connection_lost_during_a_move_fails_in_bounded_time(contract, robot):
-    requires(contract, "connection_lost", "wall_time_motion")
+@pytest.mark.parametrize("loss", ["connection_lost", "controller_gone"])
+def test_connection_lost_during_a_move_fails_in_bounded_time(contract, robot, loss):
+    requires(contract, loss, "wall_time_motion")
     start = robot.flange_pose()
-    threading.Timer(0.3, contract.set_fault, ("connection_lost",)).start()
-    result, elapsed = run_bounded(lambda: robot.move_linear(moved(start, dy=100.0),
+    lo, hi = contract.limits.envelope_min_mm, contract.limits.envelope_max_mm
+    # towards the middle, so that moves interrupted one after another stay in the envelope
+    dy = 100.0 if start[1, 3] < (lo[1] + hi[1]) / 2 else -100.0
+    timer = in_a_while(0.3, contract.set_fault, loss)
+    result, elapsed = run_bounded(lambda: robot.move_linear(moved(start, dy=dy),
                                                             contract.slow_speed))
-    assert isinstance(result, DriverOperationError), result
-    assert elapsed < BOUND_S
+    timer.cancel()
+    assert isinstance(result, (ConnectionLostError, DriverTimeoutError)), result
+    assert elapsed < contract.lost_bound_s
     result, elapsed = run_bounded(robot.stop)
     assert not isinstance(result, BaseException) and elapsed < BOUND_S
     result, elapsed = run_bounded(robot.close)
@@ -196,9 +220,68 @@ def test_refused_connection(contract):
     if robot is None:
         pytest.skip(f"{contract.name}: no wire to refuse")
     result, elapsed = run_bounded(robot.connect)
-    assert isinstance(result, DriverOperationError), result
-    assert elapsed < BOUND_S
+    assert isinstance(result, ConnectionLostError), result
+    assert "cannot connect" in str(result)
+    assert elapsed < contract.refused_bound_s
     assert not robot.connected
+
+
+def test_an_unresponsive_controller_times_out_and_is_used_again(contract, robot):
+    requires(contract, "connection_lost")
+    if not contract.reconnects_on_demand:
+        pytest.skip(f"{contract.name}: does not reconnect by itself")
+    contract.set_fault("connection_lost")
+    result, elapsed = run_bounded(robot.flange_pose)
+    assert isinstance(result, DriverTimeoutError) and "no reply" in str(result), result
+    assert elapsed < contract.request_bound_s
+    contract.reset()
+    assert close_to(robot.flange_pose(), contract.controller_pose(), contract)
+
+
+def _fails_once_gone(contract, robot):
+    """The next pose read fails; for a streamed state, the first one after the last sample
+    has aged (it polls)."""
+    def first_failure():
+        while True:
+            robot.flange_pose()
+            if not contract.streams_state:
+                return "a polled state was read from a controller that is gone"
+            time.sleep(0.01)
+    result, elapsed = run_bounded(first_failure)
+    assert isinstance(result, contract.lost_errors), result
+    assert elapsed < contract.lost_bound_s
+
+
+def test_a_controller_that_went_away_is_used_again_once_it_is_back(contract, robot):
+    requires(contract, "controller_gone")
+    robot.move_linear(moved(robot.flange_pose(), dx=10.0))
+    contract.set_fault("controller_gone")
+    _fails_once_gone(contract, robot)
+    contract.reset()
+    if not contract.reconnects_on_demand:
+        run_bounded(robot.close)
+        result, _ = run_bounded(robot.connect)
+        assert not isinstance(result, BaseException), result
+    target = moved(robot.flange_pose(), dx=10.0)
+    assert close_to(robot.move_linear(target), target, contract)
+
+
+def test_without_auto_reconnect_a_lost_link_stays_lost(contract):
+    requires(contract, "controller_gone")
+    robot = contract.robot_without_reconnect()
+    if robot is None:
+        pytest.skip(f"{contract.name}: no auto_reconnect option")
+    contract.reset()
+    robot.connect()
+    try:
+        contract.set_fault("controller_gone")
+        _fails_once_gone(contract, robot)
+        contract.reset()
+        for _ in range(2):
+            with pytest.raises(ConnectionLostError):
+                robot.flange_pose()
+    finally:
+        robot.close()
 
 
 def test_reconnect_after_the_controller_was_lost(contract, robot):
