@@ -33,6 +33,7 @@ from wocfd.clock import Clock
 from wocfd.errors import (CameraError, CameraTimeoutError, DriverInitializationError,
                           WocfdError)
 from wocfd.plugins import Camera, Frame
+from wocfd.typed import require_positive
 
 log = logging.getLogger(__name__)
 
@@ -184,8 +185,7 @@ class CaptureCamera(Camera):
         super().__init__(clock=clock, grab_timeout_s=grab_timeout_s)
         if not (latency_s >= 0.0 and math.isfinite(latency_s)):
             raise ValueError("latency_s must be a non-negative number")
-        if not open_timeout_s > 0.0:
-            raise ValueError("open_timeout_s must be positive")
+        require_positive(open_timeout_s=open_timeout_s)
         if not reconnect_max_s >= RECONNECT_FIRST_S:
             raise ValueError(f"reconnect_max_s must be at least {RECONNECT_FIRST_S}")
         if discard_frames < 0:
@@ -293,6 +293,19 @@ class CaptureCamera(Camera):
                           "stalled")
             raise CameraTimeoutError(
                 f"no fresh frame from {self.describe()} within {timeout_s:.1f} s ({detail})")
+
+    #: a live source silent for this long counts as stalled (its frames come every ~0.1 s)
+    stall_s = 2.0
+
+    def problem(self) -> str:
+        with self._cond:
+            lost, last = self._lost, self._last_frame_mono
+        if lost is not None:
+            return f"{self.describe()} is disconnected: {lost}"
+        if last is not None and time.monotonic() - last > self.stall_s:
+            return (f"{self.describe()}: no frame for {time.monotonic() - last:.0f} s: the "
+                    "camera has stalled")
+        return ""
 
     @staticmethod
     def _finish(request: _Request) -> Frame:

@@ -153,6 +153,8 @@ class EmulatorFaults:
     """Switches a test flips from its own thread."""
 
     unresponsive: bool = False   # read requests, answer nothing (a cable pulled)
+    #: verbs the controller executes but whose replies are lost (TCP path)
+    silent_verbs: frozenset = frozenset()
 
 
 class _Refusal(Exception):
@@ -396,7 +398,7 @@ class _LoopThread:
         self._stop = asyncio.Event()
         try:
             await self._setup()
-        except BaseException as err:  # report any start failure to the starting thread
+        except BaseException as err:  # noqa: BLE001 (report any start failure to the starting thread)
             self._error = err
             self._started.set()
             return
@@ -505,7 +507,10 @@ class ItriEmulator(_LoopThread):
             if self._stop.is_set():
                 return
             await asyncio.sleep(self.settings.scan_period_s)
-        replies = self.controller.handle(raw.decode("ascii", errors="replace"), peer)
+        text = raw.decode("ascii", errors="replace")
+        replies = self.controller.handle(text, peer)
+        if text.split()[:1] and text.split()[0].upper() in self.faults.silent_verbs:
+            replies = None   # executed, but its acknowledgement never arrives
         end = self.dialect.reply_terminator.encode("ascii")
         try:
             for token in replies or []:
@@ -626,7 +631,7 @@ class ItriRfc2217Emulator:
         while not self._closed.is_set():
             try:
                 client, _ = self._listener.accept()
-            except (socket.timeout, OSError):
+            except (TimeoutError, OSError):
                 continue
             self._clients.append(client)
             self._bridge(client)   # one client at a time, as a terminal-server port
@@ -652,7 +657,7 @@ class ItriRfc2217Emulator:
             while not self._closed.is_set():
                 try:
                     data = client.recv(4096)
-                except socket.timeout:
+                except TimeoutError:
                     continue
                 if not data:
                     break

@@ -9,10 +9,8 @@ The field-by-field reference is ``docs/config.md``; a commented example is
 from __future__ import annotations
 
 import dataclasses
-import inspect
 import ipaddress
 import math
-import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,15 +22,18 @@ import yaml
 from . import geometry
 from .calibration.model import FRAME_ROLES, CalibrationParams, DesignatedPoint, WorkObjectSpec
 from .clock import Clock
-from .errors import ConfigError, WocfdError
+from .errors import ConfigError, StoreError, WocfdError
+from .faces import OpcUaConfig, PlcConfig
 from .plugins import (CAMERA_GROUP, INJECTED_ARGUMENTS, ROBOT_GROUP, Camera, Robot,
                       create_plugin, load_plugin)
 from .safety import SafetyLimits
-from .typed import coerce, dataclass_from_mapping
+from .store import read_regular
+from .typed import argument_errors, coerce, dataclass_from_mapping, require_positive
 
 DEFAULT_PATH = "/etc/wocfd/wocfd.yaml"
 DEFAULT_STATE_DIR = "/var/lib/wocfd"
 DEFAULT_PORT = 5020
+DEFAULT_WEB_PORT = 8020
 
 #: reply terminators a listener can be configured with
 TERMINATORS = {"CRLF": b"\r\n", "CR": b"\r", "LF": b"\n"}
@@ -48,12 +49,15 @@ class ServerConfig:
     allow: tuple[str, ...] = ("127.0.0.0/8", "::1/128")
     terminator: Literal["CRLF", "CR", "LF"] = "CRLF"
     max_clients: int = 16
+    max_clients_per_address: int = 12
 
     def __post_init__(self):
         if not 0 <= self.port <= 65535:
             raise ValueError(f"port must be 0..65535, got {self.port}")
         if self.max_clients < 1:
             raise ValueError("max_clients must be at least 1")
+        if self.max_clients_per_address < 1:
+            raise ValueError("max_clients_per_address must be at least 1")
         try:
             ipaddress.ip_address(self.bind)
         except ValueError:
@@ -76,6 +80,40 @@ class ServerConfig:
 
 
 @dataclass(frozen=True)
+class WebConfig:
+    """The web page, HTTP API and metrics (docs/http.md). The actions (CAL, VERIFY, ABORT) need
+    ``token``; without one the page is read-only. ``enabled: false`` serves nothing."""
+
+    enabled: bool = True
+    bind: str = "127.0.0.1"
+    port: int = DEFAULT_WEB_PORT
+    token: str = ""
+    actions: bool = True
+
+    def __post_init__(self):
+        if not 0 <= self.port <= 65535:
+            raise ValueError(f"port must be 0..65535, got {self.port}")
+        try:
+            ipaddress.ip_address(self.bind)
+        except ValueError:
+            raise ValueError(f"bind must be an IP address, got {self.bind!r}") from None
+        if self.token and (len(self.token) < 12 or not self.token.isprintable()
+                           or " " in self.token):
+            raise ValueError("token must be at least 12 printable characters without spaces")
+
+    @property
+    def loopback(self) -> bool:
+        return ipaddress.ip_address(self.bind).is_loopback
+
+    def problem(self) -> str:
+        """Why this combination may not run (empty when it may)."""
+        if self.enabled and self.actions and not self.token and not self.loopback:
+            return (f"required when web.bind ({self.bind}) is not a loopback address and "
+                    "web.actions is true: set a token, or web.actions: false for a read-only page")
+        return ""
+
+
+@dataclass(frozen=True)
 class VerifyConfig:
     """Tolerances VERIFY checks the re-measured frame against (file keys ``*_deg``)."""
 
@@ -84,9 +122,8 @@ class VerifyConfig:
     timeout_s: float = 300.0
 
     def __post_init__(self):
-        for name in ("position_tolerance_mm", "angle_tolerance_rad", "timeout_s"):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"{name} must be positive")
+        require_positive(position_tolerance_mm=self.position_tolerance_mm,
+                         angle_tolerance_rad=self.angle_tolerance_rad, timeout_s=self.timeout_s)
 
 
 @dataclass(frozen=True)
@@ -119,8 +156,12 @@ class Config:
     server: ServerConfig = field(default_factory=ServerConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     audit: AuditConfig = field(default_factory=AuditConfig)
+    web: WebConfig = field(default_factory=WebConfig)
     state_dir: Path = Path(DEFAULT_STATE_DIR)
     log_level: str = "info"
+    #: the faces beside the command port (wocfd.faces); None = off
+    plc: PlcConfig | None = None
+    opcua: OpcUaConfig | None = None
 
     def build_robot(self, clock: Clock | None = None) -> Robot:
         """The configured robot plugin (not connected), with the safety limits injected.
@@ -138,7 +179,7 @@ class Config:
         return create_plugin(CAMERA_GROUP, dict(self.camera), file=self.source, key="camera",
                              clock=clock)
 
-    def work_object(self, id: int) -> WorkObjectSpec:
+    def work_object(self, id: int) -> WorkObjectSpec:  # noqa: A002 (the config key is id)
         """:raises ConfigError: no work object with that id is configured"""
         try:
             return self.work_objects[int(id)]
@@ -147,14 +188,14 @@ class Config:
             raise ConfigError(self.source, "work_objects",
                               f"no work object with id {id!r} (configured: {known})") from None
 
-    def replace(self, **changes: Any) -> "Config":
+    def replace(self, **changes: Any) -> Config:
         return dataclasses.replace(self, **changes)
 
 
 # --- loading ---------------------------------------------------------------------------------
 
 _TOP_KEYS = ("robot", "camera", "work_objects", "calibration", "safety", "server", "verify",
-             "audit", "state_dir", "log_level")
+             "audit", "web", "state_dir", "log_level", "plc", "opcua")
 
 
 def load_config(path: str | Path) -> Config:
@@ -167,6 +208,11 @@ def load_config(path: str | Path) -> Config:
         raise errors[0]
     assert config is not None
     return config
+
+
+def read_config(path: str | Path) -> tuple[Config | None, list[ConfigError]]:
+    """The config at ``path`` and every error in it (the config is None when there are)."""
+    return _load(path)
 
 
 def check_config(path: str | Path) -> list[ConfigError]:
@@ -187,24 +233,105 @@ def parse_config(mapping: Any, source: str) -> Config:
     return config
 
 
+#: limits of a config file, far above any real one (a cell's file: a few KB, depth 6)
+MAX_CONFIG_BYTES = 1024 * 1024
+MAX_CONFIG_DEPTH = 32
+MAX_CONFIG_NODES = 20_000  # values after alias expansion
+_MAX_REASON = 300
+
+
 def _load(path: str | Path) -> tuple[Config | None, list[ConfigError]]:
     source = str(path)
     try:
-        text = Path(path).read_text(encoding="utf-8")
+        raw = read_regular(Path(path), MAX_CONFIG_BYTES)
+        text = raw.decode("utf-8")
     except FileNotFoundError:
         return None, [ConfigError(source, "(file)", "no such file")]
-    except (OSError, UnicodeDecodeError) as err:
+    except StoreError as err:
+        reason = str(err).removeprefix(f"{path}: ")
+        if "too large" in reason:
+            reason += " for a config file"
+        return None, [ConfigError(source, "(file)", reason)]
+    except UnicodeDecodeError as err:
         return None, [ConfigError(source, "(file)", f"cannot read: {err}")]
+    errors: list[ConfigError] = []
     try:
-        mapping = yaml.safe_load(text)
+        mapping = _safe_yaml(text, source, errors)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "(file)"
         return None, [ConfigError(source, where, f"not valid YAML: "
                                   f"{getattr(err, 'problem', None) or err}")]
-    errors: list[ConfigError] = []
+    if errors:
+        return None, errors
     config = _parse(mapping, source, errors)
+    errors = [e if len(e.reason) <= _MAX_REASON else
+              ConfigError(e.file, e.key, e.reason[:_MAX_REASON] + " ...") for e in errors]
     return (None if errors else config), errors
+
+
+def _safe_yaml(text: str, source: str, errors: list[ConfigError]) -> Any:
+    """``yaml.safe_load`` with limits: the events are checked first (no recursion, nothing
+    built), so an alias bomb, deep nesting or a duplicate key is an error, not a blow-up."""
+    depth, nodes = 0, 0
+    stack: list[list] = []  # [anchor, expanded size] of each open collection
+    sizes: dict[str, int] = {}
+    for event in yaml.parse(text, Loader=yaml.SafeLoader):
+        if isinstance(event, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
+            depth += 1
+            if depth > MAX_CONFIG_DEPTH:
+                errors.append(ConfigError(source, "(file)", f"nested more than "
+                                          f"{MAX_CONFIG_DEPTH} levels deep"))
+                return None
+            stack.append([event.anchor, 1])
+            continue
+        if isinstance(event, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
+            depth -= 1
+            anchor, size = stack.pop()
+            if anchor:
+                sizes[anchor] = size
+        elif isinstance(event, yaml.AliasEvent):
+            size = sizes.get(event.anchor, 1)
+        elif isinstance(event, yaml.ScalarEvent):
+            size = 1
+            if event.anchor:
+                sizes[event.anchor] = 1
+        else:
+            continue
+        if stack:
+            stack[-1][1] += size
+        nodes += size
+        if nodes > MAX_CONFIG_NODES:
+            errors.append(ConfigError(source, "(file)", f"aliases expand to more than "
+                                      f"{MAX_CONFIG_NODES} values (an alias bomb?)"))
+            return None
+    loader = yaml.SafeLoader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _duplicate_keys(node, "", source, errors)
+        return loader.construct_document(node)
+    finally:
+        loader.dispose()
+
+
+def _duplicate_keys(node: yaml.Node, path: str, source: str,
+                    errors: list[ConfigError]) -> None:
+    """A key given twice in one mapping (YAML keeps the last one silently)."""
+    if isinstance(node, yaml.MappingNode):
+        seen: set = set()
+        for key_node, value_node in node.value:
+            key = key_node.value if isinstance(key_node, yaml.ScalarNode) else None
+            name = f"{path}.{key}" if path else str(key)
+            if key is not None and key in seen:
+                errors.append(ConfigError(source, name, f"given twice (again on line "
+                                          f"{key_node.start_mark.line + 1}); keep one"))
+            seen.add(key)
+            _duplicate_keys(value_node, name, source, errors)
+    elif isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            _duplicate_keys(item, f"{path}[{i}]", source, errors)
 
 
 def _parse(mapping: Any, source: str, errors: list[ConfigError]) -> Config | None:
@@ -222,11 +349,19 @@ def _parse(mapping: Any, source: str, errors: list[ConfigError]) -> Config | Non
     work_objects = _work_objects(mapping.get("work_objects"), source, errors)
     sections = {}
     for key, cls in (("calibration", CalibrationParams), ("safety", SafetyLimits),
-                     ("server", ServerConfig), ("verify", VerifyConfig), ("audit", AuditConfig)):
+                     ("server", ServerConfig), ("verify", VerifyConfig), ("audit", AuditConfig),
+                     ("web", WebConfig)):
         sections[key] = _dataclass(cls, mapping.get(key), source, key, errors)
+    if sections["web"] is not None and sections["web"].problem():
+        errors.append(ConfigError(source, "web.token", sections["web"].problem()))
+    for key, cls in (("plc", PlcConfig), ("opcua", OpcUaConfig)):  # off unless present
+        if mapping.get(key) is not None:
+            sections[key] = _dataclass(cls, mapping[key], source, key, errors)
     state_dir = _checked(mapping.get("state_dir", DEFAULT_STATE_DIR), str, source, "state_dir",
                          errors)
-    if isinstance(state_dir, str) and not Path(state_dir).is_absolute():
+    if isinstance(state_dir, str) and "\0" in state_dir:
+        errors.append(ConfigError(source, "state_dir", "must not contain a NUL character"))
+    elif isinstance(state_dir, str) and not Path(state_dir).is_absolute():
         errors.append(ConfigError(source, "state_dir", f"must be an absolute path, got "
                                   f"{state_dir!r}"))
     log_level = mapping.get("log_level", "info")
@@ -297,32 +432,9 @@ def plugin_option_errors(group: str, block: Mapping[str, Any], *, file: str,
         cls = load_plugin(group, name)
     except WocfdError as err:
         return [ConfigError(file, f"{key}.driver", str(err))]
-    init = cls.__init__
-    params = {n: p for n, p in inspect.signature(init).parameters.items()
-              if n != "self" and p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)
-              and n not in INJECTED_ARGUMENTS}
-    try:
-        hints = typing.get_type_hints(init)
-    except Exception:  # unresolvable annotations in third-party code: check names only
-        hints = {}
-    found = []
-    for option, value in block.items():
-        if option == "driver":
-            continue
-        if option not in params:
-            accepted = ", ".join(sorted(params)) or "none"
-            found.append(ConfigError(file, f"{key}.{option}",
-                                     f"unknown option of {name!r} (accepted: {accepted})"))
-            continue
-        try:
-            coerce(value, hints.get(option, Any), file=file, key=f"{key}.{option}")
-        except ConfigError as err:
-            found.append(err)
-    for option, p in params.items():
-        if p.default is inspect.Parameter.empty and option not in block:
-            found.append(ConfigError(file, f"{key}.{option}",
-                                     f"required option of {name!r} is missing"))
-    return found
+    options = {k: v for k, v in block.items() if k != "driver"}
+    return argument_errors(cls, options, file=file, key=key, reserved=INJECTED_ARGUMENTS,
+                           owner=name)[1]
 
 
 # --- work objects ----------------------------------------------------------------------------
@@ -383,6 +495,8 @@ def _work_object(entry: Any, source: str, key: str,
     if standoff is not None and not standoff > 0.0:
         errors.append(ConfigError(source, f"{key}.standoff_mm", "must be positive"))
     points = _points(entry.get("points"), entry.get("extra_points"), source, key, errors)
+    if len(errors) == n_before:
+        _frame_geometry(points, source, key, errors)
     if len(errors) > n_before:
         return None
     try:
@@ -431,6 +545,31 @@ def _points(raw: Any, extra: Any, source: str, key: str,
         errors.append(ConfigError(source, f"{key}.extra_points.{name}",
                                   "point name used twice"))
     return points
+
+
+#: the frame points must be this far apart (and the xy point this far off the x axis):
+#: closer, the frame's axes are noise (the robot would run a whole calibration for nothing)
+MIN_FRAME_SPAN_MM = 1.0
+
+
+def _frame_geometry(points: list[DesignatedPoint], source: str, key: str,
+                    errors: list[ConfigError]) -> None:
+    by_role = {p.role: p.nominal_mm for p in points if p.role in FRAME_ROLES}
+    if len(by_role) < 3:
+        return
+    origin, x_point, xy_point = (by_role[r] for r in FRAME_ROLES)
+    x_axis = x_point - origin
+    length = float(np.linalg.norm(x_axis))
+    if length < MIN_FRAME_SPAN_MM:
+        errors.append(ConfigError(source, f"{key}.points.{FRAME_ROLES[1]}",
+                                  f"is {length:.3g} mm from the origin; at least "
+                                  f"{MIN_FRAME_SPAN_MM:g} mm needed to define the x axis"))
+        return
+    off_axis = float(np.linalg.norm(np.cross(x_axis, xy_point - origin))) / length
+    if off_axis < MIN_FRAME_SPAN_MM:
+        errors.append(ConfigError(source, f"{key}.points.{FRAME_ROLES[2]}",
+                                  f"is {off_axis:.3g} mm off the x axis; at least "
+                                  f"{MIN_FRAME_SPAN_MM:g} mm needed to define the xy plane"))
 
 
 def _point(role: str, name: str, value: Any, source: str, key: str,

@@ -25,7 +25,7 @@ from .clock import SYSTEM_CLOCK, Clock
 from .errors import (CameraError, ConfigError, DriverNotFoundError, DriverOperationError,
                      DriverUnavailableError, RobotFaultError, StaleStateError, WocfdError)
 from .safety import MotionGate, MotionSpeed, SafetyLimits
-from .typed import typed_arguments
+from .typed import require_positive, typed_arguments
 
 log = logging.getLogger(__name__)
 
@@ -34,6 +34,11 @@ CAMERA_GROUP = "wocfd.cameras"
 
 #: Constructor arguments the daemon injects; a config may not set them.
 INJECTED_ARGUMENTS = frozenset({"clock", "limits"})
+
+#: vendor module -> (its distribution, the extra of pyproject.toml that installs it)
+VENDOR_LIBRARIES = {"rtde_control": ("ur-rtde", "ur"), "rtde_receive": ("ur-rtde", "ur"),
+                    "rtde_io": ("ur-rtde", "ur"), "dashboard_client": ("ur-rtde", "ur"),
+                    "pymodbus": ("pymodbus", "modbus"), "serial": ("pyserial", "serial")}
 
 
 # --- robot -----------------------------------------------------------------------------------
@@ -121,7 +126,8 @@ class Robot(ABC):
         st = self._usable_state()
         return st.base_T_flange.copy()
 
-    def move_linear(self, base_T_flange: np.ndarray, speed: MotionSpeed | None = None) -> np.ndarray:
+    def move_linear(self, base_T_flange: np.ndarray,
+                    speed: MotionSpeed | None = None) -> np.ndarray:
         """Move the flange in a straight line to ``base_T_flange``; block until the robot has
         stopped and settled. Returns the reported pose after the move.
 
@@ -141,7 +147,8 @@ class Robot(ABC):
         dist_mm, dist_rad = geometry.pose_distance(reached, base_T_flange)
         if dist_mm > self.reach_tolerance_mm or dist_rad > self.reach_tolerance_rad:
             raise DriverOperationError(
-                f"robot stopped {dist_mm:.3f} mm / {math.degrees(dist_rad):.3f} deg from the target")
+                f"robot stopped {dist_mm:.3f} mm / {math.degrees(dist_rad):.3f} deg from the "
+                "target")
         return reached.copy()
 
     def stop(self) -> None:
@@ -201,8 +208,7 @@ class Camera(ABC):
     """
 
     def __init__(self, *, clock: Clock | None = None, grab_timeout_s: float = 2.0):
-        if not grab_timeout_s > 0.0:
-            raise ValueError("grab_timeout_s must be positive")
+        require_positive(grab_timeout_s=grab_timeout_s)
         self.clock: Clock = clock or SYSTEM_CLOCK
         self.grab_timeout_s = float(grab_timeout_s)
         self._open = False
@@ -227,6 +233,12 @@ class Camera(ABC):
 
     def __exit__(self, *exc):
         self.close()
+
+    def problem(self) -> str:
+        """Why the open camera cannot deliver frames now ("" when it can): checked while
+        idle, so a stalled or lost source shows before a run fails on it. Cheap, no I/O; a
+        plugin that cannot tell returns ""."""
+        return ""
 
     def grab(self, not_before: float | None = None, timeout_s: float | None = None) -> Frame:
         """A grey frame whose exposure started at or after ``not_before`` (default: now).
@@ -282,6 +294,9 @@ def load_plugin(group: str, name: str) -> type:
     ep = matches[0]
     try:
         cls = ep.load()
+    except ModuleNotFoundError as err:
+        raise DriverUnavailableError(
+            f"{kind} plugin {name!r} ({ep.value}) needs {missing_module_hint(err)}") from err
     except Exception as err:  # any import-time failure of third-party code
         raise DriverUnavailableError(
             f"{kind} plugin {name!r} ({ep.value}) failed to import: "
@@ -290,6 +305,16 @@ def load_plugin(group: str, name: str) -> type:
         raise DriverUnavailableError(f"{kind} plugin {name!r} ({ep.value}) is not a "
                                      f"{base.__name__} subclass")
     return cls
+
+
+def missing_module_hint(err: ModuleNotFoundError) -> str:
+    """What to install for a missing module: the extra when it is a vendor library."""
+    module = (err.name or "").partition(".")[0]
+    if module not in VENDOR_LIBRARIES:
+        return f"the Python module {module or err}, which is not installed"
+    library, extra = VENDOR_LIBRARIES[module]
+    return (f"{library} (module {module}), which is not installed: "
+            f"pip install 'wocfd[{extra}]' (or 'wocfd[all]')")
 
 
 def create_plugin(group: str, options: dict[str, Any], *, file: str, key: str,

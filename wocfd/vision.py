@@ -30,8 +30,8 @@ at blur 1 / noise 2, 0.06 px at blur 2 / noise 5; a few ms with a prediction.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import cv2
 import numpy as np
@@ -58,6 +58,8 @@ _MAX_STATION_PX = 120.0        # farthest station along a leg
 _MIN_STATIONS = 12
 _MAX_CURVATURE = 1.0 / 400.0   # 1/px; a leg bending more is an arc (distortion bends far less)
 _SHARPNESS_TOL = 0.12          # |dark fraction at the vertex - opening / 2 pi| allowed
+_MAX_ROUNDING_PX = 3.0         # a rounded or blunted tip: that darkness within this inside
+_MID_WINDOW = 9                # stations averaged for the local edge level
 _DUPLICATE_PX = 4.0
 #: how far a refined vertex may lie from its coarse seed beyond the seed's own scale
 _SEED_SLACK_PX = 8.0
@@ -207,9 +209,11 @@ def _nearest_to_centre(grey: np.ndarray) -> Detection | None:
 
 
 def draw_detection(image: np.ndarray, detection: Detection | None,
-                   target_px: Sequence[float] | None = None) -> np.ndarray:
+                   target_px: Sequence[float] | None = None,
+                   extra_lines: Sequence[str] = ()) -> np.ndarray:
     """A BGR copy of ``image`` with the detected cusp (legs in green, vertex ring in red), the
-    target (default: the image centre) as a blue cross, and a line of text."""
+    target (default: the image centre) as a blue cross, and the numbers (then ``extra_lines``)
+    in a text panel at the top left (:func:`draw_text_panel`)."""
     grey = _as_grey(image)
     height, width = grey.shape
     canvas = cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
@@ -228,7 +232,7 @@ def draw_detection(image: np.ndarray, detection: Detection | None,
     cv2.line(canvas, fixed((tu, tv - arm)), fixed((tu, tv + arm)), (255, 128, 0), 1,
              cv2.LINE_AA, shift)
     if detection is None:
-        text = "no cusp"
+        lines = ["no cusp"]
     else:
         vertex = (detection.u, detection.v)
         for angle, length in zip(detection.legs_rad, detection.legs_px):
@@ -237,13 +241,35 @@ def draw_detection(image: np.ndarray, detection: Detection | None,
         cv2.circle(canvas, fixed(vertex), 6 * scale, (0, 0, 255), 1, cv2.LINE_AA, shift)
         cv2.line(canvas, fixed(vertex), fixed((tu, tv)), (0, 200, 255), 1, cv2.LINE_AA, shift)
         du, dv = detection.u - tu, detection.v - tv
-        text = (f"cusp ({detection.u:.2f}, {detection.v:.2f})  offset ({du:+.2f}, {dv:+.2f}) px"
-                f"  opening {math.degrees(detection.opening_rad):.1f} deg"
-                f"  score {detection.score:.2f}" + ("  truncated" if detection.truncated else ""))
-    cv2.putText(canvas, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(canvas, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 255, 255), 1,
-                cv2.LINE_AA)
+        lines = [f"cusp ({detection.u:.2f}, {detection.v:.2f}) px, offset ({du:+.2f}, "
+                 f"{dv:+.2f}) px",
+                 f"opening {math.degrees(detection.opening_rad):.1f} deg, score "
+                 f"{detection.score:.2f}" + (", truncated" if detection.truncated else "")]
+    draw_text_panel(canvas, [*lines, *extra_lines])
     return canvas
+
+
+def draw_text_panel(canvas: np.ndarray, lines: Sequence[str]) -> None:
+    """Write ``lines`` at the top left of the BGR ``canvas``, in place: light text on a dark
+    panel, one pass per line. (An outline drawn as thick text under thin text does not line up:
+    Hershey glyphs advance further at greater thickness, so the text looked printed twice.)"""
+    if not lines:
+        return
+    height, width = canvas.shape[:2]
+    scale = max(0.4, min(1.0, width / 1600.0))
+    thickness = 1 if scale < 0.7 else 2
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    sizes = [cv2.getTextSize(line, font, scale, thickness) for line in lines]
+    line_h = max(h + base for (_, h), base in sizes) + 6
+    pad = 6
+    panel_w = min(width, max(w for (w, _), _ in sizes) + 2 * pad)
+    panel_h = min(height, line_h * len(lines) + pad)
+    region = canvas[:panel_h, :panel_w]
+    region[:] = (region * 0.25).astype(np.uint8)   # darken: readable on any background
+    for i, ((_, h), _base) in enumerate(sizes):
+        y = pad + i * line_h + h
+        cv2.putText(canvas, lines[i], (pad, y), font, scale, (255, 255, 255), thickness,
+                    cv2.LINE_AA)
 
 
 # --- coarse stage ----------------------------------------------------------------------------
@@ -496,10 +522,26 @@ def _refine(grey: np.ndarray, seed: _Seed) -> Detection:
     if contrast < MIN_CONTRAST:
         raise _Rejected(f"contrast {contrast:.0f}")
     dark_fraction = (light - _bilinear(grey, vertex)) / contrast
-    sharpness_error = abs(dark_fraction - opening / (2.0 * math.pi))
-    if sharpness_error > _SHARPNESS_TOL:
+    expected = opening / (2.0 * math.pi)
+    sharpness_error = abs(dark_fraction - expected)
+    if dark_fraction < expected - _SHARPNESS_TOL:
+        # A real corner is rounded (or blunted): its legs meet just outside the dark region.
+        # Accept it when the darkness expected at a sharp vertex is reached within
+        # _MAX_ROUNDING_PX inside, along the bisector; the vertex stays where the legs meet.
+        inward = (dirs[0] + dirs[1]) / max(float(np.linalg.norm(dirs[0] + dirs[1])), 1e-9)
+        for depth in np.arange(0.25, _MAX_ROUNDING_PX + 1e-9, 0.25):
+            inside = (light - _bilinear(grey, vertex + depth * inward)) / contrast
+            if inside >= expected - _SHARPNESS_TOL:
+                sharpness_error = min(_SHARPNESS_TOL, sharpness_error) * (
+                    1.0 + depth / _MAX_ROUNDING_PX)
+                break
+        else:
+            raise _Rejected(f"not sharp: dark fraction {dark_fraction:.2f} at the vertex, "
+                            f"{expected:.2f} expected (and not within "
+                            f"{_MAX_ROUNDING_PX:.0f} px inside)")
+    elif sharpness_error > _SHARPNESS_TOL:
         raise _Rejected(f"not sharp: dark fraction {dark_fraction:.2f} at the vertex, "
-                        f"{opening / (2.0 * math.pi):.2f} expected")
+                        f"{expected:.2f} expected")
 
     residual = math.sqrt((fits[0].rms ** 2 + fits[1].rms ** 2) / 2.0)
     legs = (fits[0].far, fits[1].far)
@@ -677,7 +719,7 @@ def _fit_one_leg(profiles, t, s, bend, vertex, direction, normal, follow, trunca
     contrast = light - dark
     if contrast < MIN_CONTRAST:
         raise _Rejected(f"leg {k}: edge contrast {contrast:.0f}")
-    offsets, slopes, valid = _crossings(profiles, t, (light + dark) / 2.0, contrast)
+    offsets, slopes, valid = _crossings(profiles, t, _local_mid(profiles), contrast)
     if follow is not None:
         valid &= (np.abs(offsets)
                   <= follow.tolerance + 0.01 * np.maximum(s - follow.known, 0.0))
@@ -728,7 +770,8 @@ def _robust_parabola(a: np.ndarray, r: np.ndarray):
     # The naive standard error is too small: neighbouring stations share pixels and the
     # leg's extent moves with the noise. Measured on rendered legs (blur 2, noise 5): the
     # curvature term scatters 2.4 times more than the naive error says.
-    k2_error = _CURVATURE_ERROR_INFLATION * rms * math.sqrt(float(np.linalg.inv(normal_matrix)[2, 2]))
+    k2_error = (_CURVATURE_ERROR_INFLATION * rms
+                * math.sqrt(float(np.linalg.inv(normal_matrix)[2, 2])))
     if abs(coef[2]) < max(_MIN_SAGITTA_PX, 3.0 * k2_error):
         b = basis[used, :2]
         coef = np.append(np.linalg.solve(b.T @ b, b.T @ r[used]), 0.0)
@@ -757,10 +800,25 @@ def _end_of_run(ok: np.ndarray, misses: int = 3) -> int:
     return len(ok) if len(hits) == 0 else int(good[0] + hits[0])
 
 
-def _crossings(profiles: np.ndarray, t: np.ndarray, mid: float, contrast: float):
-    """Per profile: offset of the downward crossing of ``mid`` nearest the profile's centre
-    (linear between samples), the slope there, and whether the profile is a clean edge."""
-    above = profiles >= mid
+def _local_mid(profiles: np.ndarray) -> np.ndarray:
+    """Per profile, the grey level halfway between its own light and dark ends, averaged over
+    ``_MID_WINDOW`` neighbouring stations: under uneven light (a gradient, vignetting, a
+    reflection next to the leg) the edge is where the local levels cross, not a global one."""
+    ends = (profiles[:, :3].mean(axis=1) + profiles[:, -3:].mean(axis=1)) / 2.0
+    n = min(_MID_WINDOW, len(ends))
+    if n < 2:
+        return ends.astype(np.float32)
+    kernel = np.ones(n) / n
+    padded = np.pad(ends, (n // 2, n - 1 - n // 2), mode="edge")
+    return np.convolve(padded, kernel, mode="valid").astype(np.float32)
+
+
+def _crossings(profiles: np.ndarray, t: np.ndarray, mid, contrast: float):
+    """Per profile: offset of the downward crossing of ``mid`` (one level, or one per
+    profile) nearest the profile's centre (linear between samples), the slope there, and
+    whether the profile is a clean edge."""
+    mid = np.broadcast_to(np.asarray(mid, dtype=np.float32), (len(profiles),))
+    above = profiles >= mid[:, None]
     down = above[:, :-1] & ~above[:, 1:]
     # Among several crossings (only possible inside the blurred step) take the central one.
     centrality = np.where(down, -np.abs(t[:-1]), -np.inf)

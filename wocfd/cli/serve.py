@@ -6,15 +6,15 @@ import argparse
 import asyncio
 import dataclasses
 import logging
-import os
 import shutil
 import signal
 import sys
 import tempfile
 from pathlib import Path
 
-from .config import DEFAULT_PATH, Config, check_config, load_config
-from .errors import ConfigError, StoreError
+from ..config import DEFAULT_PATH, Config, check_config, load_config
+from ..errors import ConfigError, StoreError
+from ..logs import setup_logging
 
 log = logging.getLogger("wocfd.serve")
 
@@ -40,6 +40,19 @@ def register(subparsers) -> None:
     serve.add_argument("--state-dir", metavar="DIR",
                        help="state directory (overrides the config; --sim: default a "
                             "temporary directory removed at exit)")
+    serve.add_argument("--web-port", type=int, metavar="N",
+                       help="port of the web page and HTTP API (overrides the config's web.port; "
+                            "0 = any free port)")
+    serve.add_argument("--web-token", metavar="T",
+                       help="token that enables the web page's actions (overrides web.token)")
+    serve.add_argument("--no-web", action="store_true", help="serve no web page")
+    serve.add_argument("--modbus-port", type=int, metavar="N",
+                       help="serve the Modbus/TCP face for PLCs on port N (docs/plc.md; "
+                            "overrides plc.port, turns the face on; 0 = any free port)")
+    serve.add_argument("--opcua-port", type=int, metavar="N",
+                       help="serve the OPC UA face on port N (docs/opcua.md; overrides "
+                            "opcua.port, turns the face on; with --sim the user sim/sim may "
+                            "call methods)")
     serve.set_defaults(func=run_serve)
 
     check = subparsers.add_parser(
@@ -65,38 +78,10 @@ def run_check_config(args: argparse.Namespace) -> int:
     return 0
 
 
-class _JournalFormatter(logging.Formatter):
-    """``<N>`` syslog priority prefixes for journald; own timestamps only off the journal."""
-
-    PRIORITIES = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3,
-                  logging.CRITICAL: 2}
-
-    def __init__(self, journal: bool):
-        super().__init__("%(name)s: %(message)s" if journal else
-                         "%(asctime)s %(levelname)s %(name)s: %(message)s")
-        self.journal = journal
-
-    def format(self, record: logging.LogRecord) -> str:
-        text = super().format(record).replace("\n", " | ")  # one line per event
-        if self.journal:
-            return f"<{self.PRIORITIES.get(record.levelno, 6)}>{text}"
-        return text
-
-
-def setup_logging(level: str) -> None:
-    root = logging.getLogger()
-    for handler in list(root.handlers):
-        root.removeHandler(handler)
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(_JournalFormatter(bool(os.environ.get("JOURNAL_STREAM"))))
-    root.addHandler(handler)
-    root.setLevel(level.upper())
-
-
 def sim_config(scene_path: str | None, state_dir: Path) -> Config:
     """A config for a simulated cell: robot and camera are the sim plugins on one world made
     from the scene (in the device worker); the scene's work object is work object 1."""
-    from .sim.scene import default_scene, load_scene
+    from ..sim.scene import default_scene, load_scene
     scene = load_scene(scene_path) if scene_path else default_scene()
     block = {"driver": "sim", "world": "serve"}
     if scene_path:
@@ -104,6 +89,20 @@ def sim_config(scene_path: str | None, state_dir: Path) -> Config:
     spec = scene.work_object_spec(id=1)
     return Config(source=f"--sim {scene_path or '(default scene)'}", robot=dict(block),
                   camera=dict(block), work_objects={spec.id: spec}, state_dir=state_dir)
+
+
+def face_overrides(cfg: Config, args: argparse.Namespace) -> Config:
+    """``--modbus-port`` and ``--opcua-port``: the face on, on that port."""
+    from ..faces import OpcUaConfig, PlcConfig
+    if getattr(args, "modbus_port", None) is not None:
+        cfg = cfg.replace(plc=dataclasses.replace(cfg.plc or PlcConfig(), port=args.modbus_port))
+    if getattr(args, "opcua_port", None) is not None:
+        opcua = dataclasses.replace(cfg.opcua or OpcUaConfig(), port=args.opcua_port)
+        if args.sim and not opcua.users:
+            from ..faces import SIM_OPCUA_USERS
+            opcua = dataclasses.replace(opcua, users=dict(SIM_OPCUA_USERS))
+        cfg = cfg.replace(opcua=opcua)
+    return cfg
 
 
 def run_serve(args: argparse.Namespace) -> int:
@@ -141,7 +140,15 @@ def run_serve(args: argparse.Namespace) -> int:
                 port=args.port if args.port is not None else cfg.server.port)
             if args.state_dir:
                 cfg = cfg.replace(state_dir=Path(args.state_dir).resolve())
-            return cfg.replace(server=server)
+            web = cfg.web
+            if args.web_port is not None or args.web_token is not None or args.no_web:
+                web = dataclasses.replace(
+                    web, port=web.port if args.web_port is None else args.web_port,
+                    token=web.token if args.web_token is None else args.web_token,
+                    enabled=web.enabled and not args.no_web)
+                if web.problem():
+                    raise ValueError(f"web: {web.problem()}")
+            return face_overrides(cfg.replace(server=server, web=web), args)
 
         try:
             config = overrides(config)
@@ -150,7 +157,7 @@ def run_serve(args: argparse.Namespace) -> int:
             return 2
         if cli_level is None:
             logging.getLogger().setLevel(config.log_level.upper())
-        from .daemon import Daemon
+        from ..daemon import Daemon
         daemon = Daemon(config, config_path=config_path, cli_log_level=cli_level,
                         overrides=overrides)
         return asyncio.run(daemon.run())
