@@ -25,10 +25,8 @@ SOURCE_DIRS = {"wocfd": "wocfd", "sim": "wocfd.sim", "drivers": "wocfd.drivers"}
 VENDOR_MODULES = ("ur_rtde", "rtde_control", "rtde_receive", "rtde_io", "dashboard_client",
                   "script_client", "pymodbus", "serial", "asyncua")
 
-#: importer -> imported, tolerated until the emulators are written from docs/ alone (issue 8)
-KNOWN_SIM_TO_DRIVERS: set[tuple[str, str]] = {
-    ("wocfd.sim.itri_emulator", "wocfd.drivers.itri7a6"),   # RasDialect
-}
+#: importer -> imported, tolerated (none left: every emulator is written from docs/ alone)
+KNOWN_SIM_TO_DRIVERS: set[tuple[str, str]] = set()
 
 #: import cycles tolerated until their fix lands (none left: calibration/run.py broke the last)
 KNOWN_CYCLES: set[frozenset[str]] = set()

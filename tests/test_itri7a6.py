@@ -37,8 +37,8 @@ def test_default_dialect_renders_the_documented_commands():
 
 def test_driver_and_emulator_take_the_documented_dialect_keys():
     emulator_keys = [f.name for f in fields(itri_emulator.Dialect)]
-    assert emulator_keys == [f.name for f in fields(RasDialect)
-                             if f.name != "unreachable_error_codes"]    # the driver's reading
+    driver_only = ("unreachable_error_codes", "fault_error_codes")     # how it reads refusals
+    assert emulator_keys == [f.name for f in fields(RasDialect) if f.name not in driver_only]
     assert itri_emulator.Dialect() == itri_emulator.Dialect(
         **{k: getattr(RasDialect(), k) for k in emulator_keys})          # the same defaults
 
