@@ -27,6 +27,8 @@ import yaml
 from wocfd.errors import ConfigError
 from wocfd.plugins import missing_module_hint
 
+from .process import ChildProcess
+
 
 @dataclass(frozen=True)
 class EmulatorEntry:
@@ -158,43 +160,27 @@ class SimCellProcess:
     URL when it runs one. ``stop()`` sends SIGTERM and returns the exit code."""
 
     def __init__(self, *args: str, start_timeout_s: float = 30.0):
-        import subprocess
-        import time
-
-        from wocfd.children import module_command
-
-        self.proc = subprocess.Popen(module_command("wocfd.sim.cell", *args),
-                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                     stderr=subprocess.PIPE, text=True)
         self.lines: list[str] = []
-        deadline = time.monotonic() + start_timeout_s
-        while not self.lines or not self.lines[-1].startswith("sim-cell: ready"):
-            line = self.proc.stdout.readline()
-            if not line or time.monotonic() > deadline:
-                self.stop()
-                raise RuntimeError(f"sim-cell did not start: {''.join(self.lines)}"
-                                   f"{self.proc.stderr.read() if self.proc.stderr else ''}")
-            self.lines.append(line.rstrip("\n"))
+        self.child = ChildProcess.module("wocfd.sim.cell", *args)
+        self.proc = self.child.proc
+        self.child.wait_ready(self._ready_line, start_timeout_s, "sim-cell",
+                              output=lambda: "\n".join(self.lines) + self.child.stderr_text())
         urls = [line.split()[-1] for line in self.lines if line.startswith("sim-cell: camera")]
         self.stream_url = urls[0] if urls else None
-        self.rest = ""
+
+    def _ready_line(self) -> bool:
+        line = self.proc.stdout.readline()
+        if line:
+            self.lines.append(line.rstrip("\n"))
+        return bool(line) and line.startswith("sim-cell: ready")
+
+    @property
+    def rest(self) -> str:
+        """What it printed after the ready line, once stopped."""
+        return self.child.rest
 
     def stop(self, sig: int = signal.SIGTERM) -> int:
-        import subprocess
-
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout=10.0)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10.0)
-        if self.proc.stdout and not self.proc.stdout.closed:
-            self.rest = self.proc.stdout.read()
-            self.proc.stdout.close()
-        if self.proc.stderr and not self.proc.stderr.closed:
-            self.proc.stderr.close()
-        return self.proc.returncode
+        return self.child.stop(sig)
 
     def __enter__(self):
         return self

@@ -7,9 +7,10 @@ import re
 import signal
 import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
+
+from wocfd.sim.process import ChildProcess
 
 LISTENING = re.compile(r"listening on 127\.0\.0\.1:(\d+)")
 WEB = re.compile(r"web page on http://127\.0\.0\.1:(\d+)/")
@@ -55,7 +56,8 @@ class Client:
 
 
 class DaemonProcess:
-    """``python -m wocfd serve ... --port 0``; stderr goes to ``log_path``."""
+    """``python -m wocfd serve ... --port 0`` (importing the ``wocfd`` the tests import); its
+    output goes to ``log_path``."""
 
     def __init__(self, workdir: Path, *serve_args: str, env: dict[str, str] | None = None,
                  log_level: str = "info", name: str = "daemon"):
@@ -70,32 +72,40 @@ class DaemonProcess:
 
     def start(self, timeout: float = 60.0) -> DaemonProcess:
         self._log = open(self.log_path, "ab")  # noqa: SIM115 (closed in stop())
-        offset = self.log_path.stat().st_size
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "wocfd", "--log-level", self.log_level, "serve",
-             "--web-port", "0", *self.serve_args, "--bind", "127.0.0.1", "--port", "0"],
-            stdin=subprocess.DEVNULL, stdout=self._log, stderr=self._log, env=self.env,
-            start_new_session=True)  # its own process group: the daemon and its worker
-        deadline = time.monotonic() + timeout
-        listening_at = None
-        while time.monotonic() < deadline:
-            text = self.log_path.read_bytes()[offset:].decode(errors="replace")
-            match = LISTENING.search(text)
-            if match:
-                self.port = int(match.group(1))
-                if listening_at is None:
-                    listening_at = time.monotonic()
-                web = WEB.search(text)
-                # the web page starts right after the command port, unless it is switched off
-                if web or time.monotonic() - listening_at > 3.0:
-                    self.web_port = int(web.group(1)) if web else 0
-                    return self
-            if self.proc.poll() is not None:
-                self._log.close()
-                raise RuntimeError(f"wocfd serve exited with {self.proc.returncode}:\n{text}")
-            time.sleep(0.05)
-        self.kill()
-        raise TimeoutError("wocfd serve did not start listening")
+        self._offset = self.log_path.stat().st_size
+        self._listening_at: float | None = None
+        self.child = ChildProcess.module(
+            "wocfd", "--log-level", self.log_level, "serve", "--web-port", "0",
+            *self.serve_args, "--bind", "127.0.0.1", "--port", "0",
+            stdout=self._log, stderr=self._log, env=self.env,
+            new_session=True)  # its own process group: the daemon and its worker
+        self.proc = self.child.proc
+        try:
+            self.child.wait_ready(self._listening, timeout, "wocfd serve",
+                                  output=self._new_log)
+        except RuntimeError:
+            self._log.close()
+            raise
+        return self
+
+    def _new_log(self) -> str:
+        return self.log_path.read_bytes()[self._offset:].decode(errors="replace")
+
+    def _listening(self) -> bool:
+        """Both ports read from the log: the web page starts right after the command port,
+        unless it is switched off (then 3 s without it is enough)."""
+        text = self._new_log()
+        match = LISTENING.search(text)
+        if not match:
+            return False
+        self.port = int(match.group(1))
+        if self._listening_at is None:
+            self._listening_at = time.monotonic()
+        web = WEB.search(text)
+        if web or time.monotonic() - self._listening_at > 3.0:
+            self.web_port = int(web.group(1)) if web else 0
+            return True
+        return False
 
     @property
     def log(self) -> str:
@@ -112,10 +122,9 @@ class DaemonProcess:
         self.proc.send_signal(sig)
 
     def stop(self, timeout: float = 30.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
+        """SIGTERM, then SIGKILL after ``timeout``; the exit code."""
         try:
-            return self.proc.wait(timeout)
+            return self.child.stop(signal.SIGTERM, timeout)
         finally:
             self._log.close()
 
@@ -133,9 +142,8 @@ class DaemonProcess:
             self.proc.wait(10)
 
     def kill(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(10)
+        if self.proc is not None:
+            self.child.stop(signal.SIGKILL)
         self._log.close()
 
     def wait_status(self, predicate, timeout: float = 60.0, period: float = 0.05,

@@ -4,14 +4,10 @@ the GIL, so the emulator must never share an interpreter with a client)."""
 from __future__ import annotations
 
 import json
-import signal
 import socket
-import subprocess
-import time
 from typing import Any
 
-from wocfd.children import module_command
-
+from ..process import ChildProcess
 from .controller import CONTROL_PORT
 
 
@@ -75,55 +71,44 @@ class UrEmulatorControl:
 
 class UrEmulatorProcess:
     """``python -m wocfd.sim.ur`` in its own process (ur_rtde's constructors hold the
-    GIL, so the emulator must never share an interpreter with a client)."""
+    GIL, so the emulator must never share an interpreter with a client); ready once its
+    control channel answers."""
 
     def __init__(self, host: str, scene: str | None = None, *, time_scale: float = 1.0,
                  extra_args: tuple[str, ...] = (), start_timeout_s: float = 15.0):
         self.host = host
-        args = module_command("wocfd.sim.ur", "--host", host, "--time-scale", str(time_scale),
-                              *extra_args)
+        args = ["--host", host, "--time-scale", str(time_scale), *extra_args]
         if scene:
             args += ["--scene", scene]
-        self.proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                     stderr=subprocess.PIPE, text=True)
         self.control_port = CONTROL_PORT
         for i, a in enumerate(extra_args):
             if a == "--control-port":
                 self.control_port = int(extra_args[i + 1])
-        deadline = time.monotonic() + start_timeout_s
-        while True:
-            if self.proc.poll() is not None:
-                err = self.proc.stderr.read()
-                raise RuntimeError(f"UR emulator exited with {self.proc.returncode}: {err}")
-            try:
-                self.control = UrEmulatorControl(host, self.control_port, timeout_s=5.0)
-                self.control.request("ping")
-                return
-            except OSError:
-                if time.monotonic() > deadline:
-                    self.close()
-                    raise RuntimeError(f"UR emulator on {host} did not start in "
-                                       f"{start_timeout_s:.0f} s")
-                time.sleep(0.05)
+        self.control: UrEmulatorControl | None = None
+        self.child = ChildProcess.module("wocfd.sim.ur", *args)
+        self.proc = self.child.proc
+        self.child.wait_ready(self._answers, start_timeout_s, f"UR emulator on {host}")
+
+    def _answers(self) -> bool:
+        try:
+            control = UrEmulatorControl(self.host, self.control_port, timeout_s=5.0)
+        except OSError:
+            return False
+        try:
+            control.request("ping")
+        except OSError:
+            control.close()
+            return False
+        self.control = control
+        return True
 
     def close(self) -> None:
-        ctl = getattr(self, "control", None)
-        if ctl is not None:
-            ctl.close()
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=5.0)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=5.0)
-        for stream in (self.proc.stdout, self.proc.stderr):
-            if stream:
-                stream.close()
+        if self.control is not None:
+            self.control.close()
+        self.child.stop(timeout_s=5.0)
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
         self.close()
-
