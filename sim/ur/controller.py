@@ -11,9 +11,10 @@ import re
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from types import SimpleNamespace
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -668,7 +669,7 @@ class UrController:
             if not self.fault("protective_stop"):
                 return "Cannot unlock protective stop until 5s after occurrence. Always " \
                        "inspect cause of protective stop before unlocking"
-            setattr(self.faults, "protective_stop", False)
+            self.faults.protective_stop = False
             return "Protective stop releasing"
         if low == "close safety popup":
             return "closing safety popup"

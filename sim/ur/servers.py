@@ -12,8 +12,9 @@ import socket
 import struct
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -54,7 +55,7 @@ class _Listener:
         while self.sock is s:
             try:
                 conn, _ = s.accept()
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError:
                 return
@@ -129,7 +130,7 @@ class UrEmulator:
                 f"ur_rtde 1.6.5) on {self.host}: RTDE {RTDE_PORT}, dashboard {DASHBOARD_PORT}, "
                 f"script {SCRIPT_PORT}, control {e['control']}")
 
-    def start(self) -> "UrEmulator":
+    def start(self) -> UrEmulator:
         try:
             self._control_listener.start()
             for listener in self._ur_listeners:
@@ -346,7 +347,7 @@ class UrEmulator:
                 if cmd:
                     c.commands_received += 1
                 c.record(port="rtde", conn=s.number, msg=name, recipe=recipe_id,
-                         values={n: v for n, v in zip(names, values)})
+                         values=dict(zip(names, values)))
                 return None
             c.record(port="rtde", conn=s.number, msg=name, error="unexpected message")
             return None
@@ -461,7 +462,7 @@ class UrEmulator:
                 try:
                     request = json.loads(raw)
                     reply = {"ok": True, **self._control(request)}
-                except Exception as err:  # report every bad request back to the caller
+                except Exception as err:  # noqa: BLE001 (every bad request is reported back)
                     reply = {"ok": False, "error": f"{type(err).__name__}: {err}"}
                 f.write(json.dumps(reply).encode() + b"\n")
                 f.flush()
@@ -552,7 +553,7 @@ def _read_programs(sock: socket.socket, closing: Callable[[], bool], idle_s: flo
     while not closing():
         try:
             data = sock.recv(65536)
-        except socket.timeout:
+        except TimeoutError:
             if not buf.strip():
                 continue
             if wrapped and not buf.rstrip().endswith(b"end"):
