@@ -285,6 +285,7 @@ class ModbusEmulator:
         self.image = [0] * self._size
         self._last_seq = 0
         self._beats = 0
+        self.scans = 0                # scans finished: one more has seen every earlier write
         self._motion = None           # (seq, Motion, wall start)
         self._next_beat = 0.0
         self._loop = asyncio.new_event_loop()
@@ -293,6 +294,12 @@ class ModbusEmulator:
         self._closed = False
         self._thread = threading.Thread(target=self._run, name=f"modbus-emulator:{port}",
                                         daemon=True)
+
+    @property
+    def connections(self) -> int:
+        """Client connections open now."""
+        server = getattr(self, "_server", None)
+        return len(server.active_connections) if server is not None else 0
 
     @property
     def moving(self) -> bool:
@@ -439,6 +446,7 @@ class ModbusEmulator:
         self._play(now)
         if not frozen:
             self._publish()
+        self.scans += 1
 
     def _watch_wocfd(self, now: float) -> None:
         """The controller program's half of "when wocfd goes away": a move halts when wocfd's

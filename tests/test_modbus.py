@@ -3,7 +3,6 @@ server, loopback, ephemeral ports), plus the register map's encodings."""
 
 import inspect
 import math
-import time
 from dataclasses import fields
 
 import numpy as np
@@ -215,8 +214,7 @@ def test_frozen_heartbeat_is_a_fault_and_nothing_is_sent(emulator):
         robot.move_linear(offset(st.base_T_flange, dx=5.0))
     assert emulator.writes == writes
     emulator.faults.heartbeat_frozen = False
-    time.sleep(0.1)
-    assert robot.state().fault is None
+    wait_for(lambda: robot.state().fault is None, what="the heartbeat seen again")
     robot.close()
 
 
@@ -261,17 +259,15 @@ def test_emulator_refuses_writes_to_status_and_unknown_commands(emulator):
         assert client.read_holding_registers(500, count=1).isError()
         assert client.write_registers(0, [99]).isError() is False
         assert client.write_register(17, 5).isError() is False        # CMD_SEQ: the trigger
-        deadline = time.monotonic() + 2.0
-        while time.monotonic() < deadline:
-            status, ack, done, code = client.read_holding_registers(100, count=4).registers
-            if done == 5:
-                break
-            time.sleep(0.01)
+        wait_for(lambda: client.read_holding_registers(102, count=1).registers == [5], 2.0,
+                 "DONE_SEQ 5")
+        status, ack, done, code = client.read_holding_registers(100, count=4).registers
         assert (ack, done, code) == (5, 5, ControllerError.UNKNOWN_COMMAND)
         assert status & StatusBit.ERROR and status & StatusBit.READY
         client.write_registers(0, [Command.RESET])
         client.write_register(17, 5)      # the same seq again: no new command
-        time.sleep(0.05)
+        scans = emulator.scans
+        wait_for(lambda: emulator.scans > scans, what="a scan after the write")
         assert client.read_holding_registers(103, count=1).registers == [
             ControllerError.UNKNOWN_COMMAND]
     finally:
@@ -280,7 +276,7 @@ def test_emulator_refuses_writes_to_status_and_unknown_commands(emulator):
 
 def test_connection_dropped_by_controller(robot, emulator):
     emulator.drop_connections()
-    time.sleep(0.05)
+    wait_for(lambda: emulator.connections == 0, what="the connections dropped")
     with pytest.raises(ConnectionLostError):
         robot.flange_pose()
     robot.flange_pose()

@@ -1,7 +1,6 @@
 """The UR controller emulator against the real ur_rtde 1.6.5 client library (no wocfd driver)."""
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -9,6 +8,7 @@ import pytest
 import dashboard_client
 import rtde_control
 import rtde_receive
+from polling import wait_for
 from wocfd import geometry
 from wocfd.sim.ur.control import UrEmulatorProcess
 
@@ -50,11 +50,11 @@ def _healthy(emulator, control):
     emulator.control.reset()
 
 
-def wait_for(condition, timeout_s=5.0):
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        assert time.monotonic() < deadline, "condition not met in time"
-        time.sleep(0.002)
+def caught_up(receive, emulator):
+    """Wait until the receive stream carries a sample the controller took after this moment
+    (what the controller did before is in it)."""
+    now = emulator.control.status()["timestamp"]
+    wait_for(lambda: receive.getTimestamp() >= now, what="the stream caught up")
 
 
 def _rotation_close(a, b, tol=1e-9):
@@ -87,51 +87,51 @@ def test_blocking_movel_ends_exactly_on_the_target(receive, control, emulator):
     assert robot_time >= math.hypot(0.03, 0.02) / 0.25
 
 
-def test_async_movel_reports_progress_and_stopl_stops_it(receive, control):
+def test_async_movel_reports_progress_and_stopl_stops_it(receive, control, emulator):
     start = receive.getActualTCPPose()
     target = list(start)
     target[1] += 0.15
     before = control.getAsyncOperationProgressEx()
     assert control.moveL(target, 0.05, 1.2, True)     # 3 s robot time = 0.3 s wall
-    deadline = time.monotonic() + 5.0
-    while control.getAsyncOperationProgressEx().operationId() == before.operationId():
-        assert time.monotonic() < deadline
-        time.sleep(0.002)
+    wait_for(lambda: control.getAsyncOperationProgressEx().operationId()
+             != before.operationId(), what="a new async operation")
     assert control.getAsyncOperationProgressEx().isAsyncOperationRunning()
-    while receive.getActualTCPPose()[1] < start[1] + 0.01:   # the pose streams mid-move
-        assert time.monotonic() < deadline
-        time.sleep(0.002)
+    wait_for(lambda: receive.getActualTCPPose()[1] >= start[1] + 0.01,   # streams mid-move
+             what="the pose moving")
     assert not control.isSteady()
     control.stopL(2.0)
-    stopped = receive.getActualTCPPose()
+    stopped = emulator.control.status()["tcp_pose"]  # stopL has returned: the robot is still
     assert start[1] + 0.01 <= stopped[1] < target[1] - 0.01
     assert not control.getAsyncOperationProgressEx().isAsyncOperationRunning()
     assert control.getAsyncOperationProgress() < 0
-    time.sleep(0.05)
+    caught_up(receive, emulator)
+    assert receive.getActualTCPPose() == stopped
+    caught_up(receive, emulator)                     # and stays still
     assert receive.getActualTCPPose() == stopped
     assert control.isSteady()
 
 
-def test_set_tcp_moves_the_reported_tcp_along_the_tool_axis(receive, control):
+def test_set_tcp_moves_the_reported_tcp_along_the_tool_axis(receive, control, emulator):
     flange = receive.getActualTCPPose()       # TCP = flange, tool z points down
     try:
         assert control.setTcp([0.0, 0.0, 0.1, 0.0, 0.0, 0.0])
         assert control.getTCPOffset() == pytest.approx([0.0, 0.0, 0.1, 0.0, 0.0, 0.0])
-        time.sleep(0.02)
+        caught_up(receive, emulator)
         tcp = receive.getActualTCPPose()
         assert tcp[2] == pytest.approx(flange[2] - 0.1, abs=1e-12)
         assert tcp[:2] == pytest.approx(flange[:2], abs=1e-12)
     finally:
         control.setTcp([0.0] * 6)
-    time.sleep(0.02)
+    caught_up(receive, emulator)
     assert receive.getActualTCPPose() == pytest.approx(flange, abs=1e-12)
 
 
 def test_flange_pose_getter(receive, control):
-    control.getActualToolFlangePose()        # the first call returns stale registers (pitfall)
-    time.sleep(0.01)
-    assert control.getActualToolFlangePose() == pytest.approx(receive.getActualTCPPose(),
-                                                              abs=1e-12)
+    # a realtime command: each call returns at once what the registers hold, so the first
+    # one returns stale values (the pitfall); the flange pose arrives a cycle or two later
+    control.getActualToolFlangePose()
+    wait_for(lambda: control.getActualToolFlangePose() == pytest.approx(
+        receive.getActualTCPPose(), abs=1e-12), what="the flange pose in the registers")
 
 
 def test_a_second_control_interface_is_refused_in_use(control):
@@ -142,7 +142,7 @@ def test_a_second_control_interface_is_refused_in_use(control):
 
 def test_protective_stop_shows_and_refuses_motion(receive, control, emulator):
     emulator.control.fault("protective_stop")
-    time.sleep(0.02)
+    caught_up(receive, emulator)
     assert receive.isProtectiveStopped()
     assert receive.getSafetyStatusBits() & (1 << 2)
     target = receive.getActualTCPPose()
@@ -200,11 +200,13 @@ def test_protective_stop_pauses_and_play_resumes_the_move(receive, control, emul
     target = list(start)
     target[0] += 0.1
     assert control.moveL(target, 0.05, 1.2, True)         # 2 s robot time, 0.2 s wall
-    time.sleep(0.05)
-    emulator.control.fault("protective_stop")
-    time.sleep(0.05)
-    halted = receive.getActualTCPPose()
+    wait_for(lambda: receive.getActualTCPPose()[0] > start[0] + 0.005, what="the move going")
+    emulator.control.fault("protective_stop")             # the next controller cycle halts
+    wait_for(lambda: not emulator.control.status()["moving"], what="the robot halted")
+    halted = emulator.control.status()["tcp_pose"]
     assert start[0] < halted[0] < target[0]
+    caught_up(receive, emulator)
+    assert receive.getActualTCPPose() == halted
     assert receive.getRuntimeState() == 4                 # PAUSED
     d = dashboard_client.DashboardClient(HOST)
     d.connect()
@@ -215,10 +217,7 @@ def test_protective_stop_pauses_and_play_resumes_the_move(receive, control, emul
         d.play()
     finally:
         d.disconnect()
-    deadline = time.monotonic() + 5.0
-    while receive.getActualTCPPose()[0] < target[0] - 1e-12:
-        assert time.monotonic() < deadline
-        time.sleep(0.01)
+    wait_for(lambda: receive.getActualTCPPose()[0] >= target[0] - 1e-12, what="the move done")
     assert receive.getRuntimeState() == 2
 
 

@@ -686,6 +686,7 @@ class UrController:
     def status(self) -> dict[str, Any]:
         now = self.wall()
         return {
+            "timestamp": self.timestamp(now),      # RTDE's: a sample this new is after now
             "flange_mm": geometry.translation(self.flange_now(now)).tolist(),
             "base_T_flange": self.flange_now(now).tolist(),
             "tcp_pose": ur_pose(self.tcp_pose_now(now)).tolist(),
