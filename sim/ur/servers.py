@@ -462,7 +462,7 @@ class UrEmulator:
                 try:
                     request = json.loads(raw)
                     reply = {"ok": True, **self._control(request)}
-                except Exception as err:  # noqa: BLE001 (every bad request goes back to the caller)
+                except Exception as err:  # noqa: BLE001 (every bad request is reported back)
                     reply = {"ok": False, "error": f"{type(err).__name__}: {err}"}
                 f.write(json.dumps(reply).encode() + b"\n")
                 f.flush()
