@@ -102,6 +102,10 @@ CAMERA_CHECK_CENTRING_MOVES = 3
 CAMERA_CHECK_TURN_RAD = math.radians(45.0)
 CAMERA_CHECK_SIGMAS = 4.0
 CAMERA_CHECK_MIN_PX = 0.4
+#: the gate of a point's later images, relative to the first's
+LATER_GATE_SLACK = 1.5
+#: each step of a widening search multiplies the gate by this
+SEARCH_WIDENING = 1.6
 #: a region of interest reaches this far (px) past the identity gate, so that a vertex at its
 #: edge still has the first ~30 px of each leg inside it
 ROI_LEG_MARGIN_PX = 60.0
@@ -247,6 +251,19 @@ class AmbiguousPoint(CalibrationError):
         self.point = point
         self.rival_mm = rival_mm
         super().__init__(step, f"{point} ambiguous: a second cusp {rival_mm:.0f} mm away fits too")
+
+
+class GateRefusal(CalibrationError):
+    """A result that missed ``calibration.accept``; ``result`` is what was refused (for the
+    benchmark and the log; it is never stored)."""
+
+    def __init__(self, step: str, reason: str, result: CalibrationResult):
+        super().__init__(step, reason)
+        self.result = result
+
+
+class _NothingNear(CalibrationError):
+    """No cusp within the gate, or every one rejected only for being outside it."""
 
 
 def offset_weights(offsets) -> np.ndarray:
@@ -742,9 +759,14 @@ class ImprovedRun(RunBase):
         p, m = self.params, self.model
         estimate = self._predict_point(track, done)
         predicted = estimate.copy()
-        radius = identity.prediction_radius_mm(
-            track.point.nominal_mm, [t.point.nominal_mm for t in done], p.nominal_error_mm,
-            p.nominal_error_rad, p.nominal_tilt_rad)
+        done_cad = [t.point.nominal_mm for t in done]
+        radius = identity.prediction_radius_mm(track.point.nominal_mm, done_cad,
+                                               p.nominal_error_mm, p.nominal_error_rad,
+                                               p.nominal_tilt_rad)
+        # when nothing is within the gate, the search widens to the capture range
+        capture = max(radius, identity.prediction_radius_mm(track.point.nominal_mm, done_cad,
+                                                            p.capture_mm, p.capture_rad,
+                                                            p.nominal_tilt_rad))
         good = {1: False, 2: False}
         # A robot that repeats worse than the tolerance could never meet it: stop at a few
         # sigma of what the images show (the least squares, not the stop, gives the point).
@@ -759,7 +781,10 @@ class ImprovedRun(RunBase):
             target = self.model.pose_for(estimate, view)
             if moves >= 2 * p.max_servo_moves:
                 raise self.fail(f"point {track.point.name} did not converge in {moves} moves")
-            if moves and np.linalg.norm(target[:3, 3] - self.pose[:3, 3]) > p.max_correction_mm \
+            # a cusp found by widening the search passed the identity checks: its correction
+            # may be as large as the search was wide
+            limit = max(p.max_correction_mm, radius)
+            if moves and np.linalg.norm(target[:3, 3] - self.pose[:3, 3]) > limit \
                     and view == self.view:
                 raise self.fail(f"a correction of {np.linalg.norm(target[:3, 3] - self.pose[:3, 3]):.1f} "
                                 f"mm for point {track.point.name} exceeds max_correction_mm")
@@ -768,8 +793,9 @@ class ImprovedRun(RunBase):
             moves += 1
             self.view = view
             self.stats.servo_iterations += 1
-            e = self._look_point(track, done, view, estimate, predicted,
-                                 max(radius, gate / m.scale_px_per_mm))
+            e, radius = self._look_point(track, done, view, estimate, predicted,
+                                         max(radius, gate / m.scale_px_per_mm),
+                                         capture if not track.observations else None)
             track.observations.append(steps.Observation(self.pose.copy(), e))
             track.views.append(view)
             if np.linalg.norm(e) < tolerance:
@@ -782,9 +808,12 @@ class ImprovedRun(RunBase):
         track.estimate = estimate
 
     def _look_point(self, track: _PointTrack, done: list[_PointTrack], view: int,
-                    estimate: np.ndarray, predicted: np.ndarray, radius_mm: float) -> np.ndarray:
+                    estimate: np.ndarray, predicted: np.ndarray, radius_mm: float,
+                    capture_mm: float | None):
         """Grab a frame, detect every cusp that could be the point, keep the one that is (see
-        wocfd.calibration.identity); its offset from the target pixel (px).
+        wocfd.calibration.identity); its offset from the target pixel (px) and the gate (mm)
+        it was found in. With ``capture_mm``, a frame with nothing within the gate is searched
+        again, in widening steps up to the capture range (the identity checks still apply).
 
         :raises AmbiguousPoint: when more than one cusp fits
         :raises CalibrationError: when none does, naming why the nearest does not"""
@@ -793,20 +822,29 @@ class ImprovedRun(RunBase):
         w1 = time.perf_counter()
         chosen = None
         try:
-            half = radius_mm * m.scale_px_per_mm + ROI_LEG_MARGIN_PX
-            u, v = m.target_px
-            roi = (int(math.floor(u - half)), int(math.floor(v - half)),
-                   int(2 * half) + 1, int(2 * half) + 1)
-            found = self.detect(frame.image, roi)
-            chosen, offset = self._choose(track, done, view, found, estimate, predicted,
-                                          radius_mm)
+            while True:
+                half = radius_mm * m.scale_px_per_mm + ROI_LEG_MARGIN_PX
+                u, v = m.target_px
+                roi = (int(math.floor(u - half)), int(math.floor(v - half)),
+                       int(2 * half) + 1, int(2 * half) + 1)
+                found = self.detect(frame.image, roi)
+                try:
+                    chosen, offset = self._choose(track, done, view, found, estimate, predicted,
+                                                  radius_mm)
+                    break
+                except _NothingNear:
+                    if capture_mm is None or radius_mm >= capture_mm:
+                        raise
+                    radius_mm = min(capture_mm, SEARCH_WIDENING * radius_mm)
+                    log.info("nothing fits point %s near its prediction; searching %.0f mm "
+                             "around it", track.point.name, radius_mm)
         finally:
             self.stats.vision_time_s += time.perf_counter() - w1
             self.stats.images += 1
             self._notify("on_image", frame.image, frame.stamp, chosen,
                          f"point {track.point.name}")
         track.appearance.setdefault(view, Appearance.of(chosen))
-        return offset
+        return offset, radius_mm
 
     def _choose(self, track: _PointTrack, done: list[_PointTrack], view: int, found,
                 estimate: np.ndarray, predicted: np.ndarray, radius_mm: float):
@@ -823,9 +861,12 @@ class ImprovedRun(RunBase):
                                      prior=None if both else (estimate, POINT_PRIOR_SIGMA_MM))
             why = []
             d_pred = float(np.linalg.norm(x - predicted))
-            if d_pred > radius_mm:
+            # once a cusp was taken, its rays decide; the gate only keeps far cusps out (a
+            # single view's depth is the prediction's, so its distance may still grow a little)
+            gate = radius_mm * (LATER_GATE_SLACK if track.observations else 1.0)
+            if d_pred > gate:
                 why.append(f"{d_pred:.1f} mm from where {name} is predicted (gate "
-                           f"{radius_mm:.1f} mm)")
+                           f"{gate:.1f} mm)")
             if track.observations:
                 j = steps.point_jacobian(self.pose[:3, :3], m.camera)
                 ray = float(np.linalg.norm(
@@ -853,11 +894,15 @@ class ImprovedRun(RunBase):
                                  float(np.linalg.norm(fits[1][2] - fits[0][2])))
         if not fits:
             if not rejected:
-                raise self.fail(f"feature lost while looking for point {name}: no cusp within "
-                                f"{radius_mm:.0f} mm of where it is predicted")
+                raise _NothingNear(self.machine.state.value,
+                                   f"feature lost while looking for point {name} in view {view}: "
+                                   f"no cusp within {radius_mm:.0f} mm of where it is predicted")
             det, e, x, why = min(rejected, key=lambda c: float(np.linalg.norm(c[2] - predicted)))
-            raise self.fail(f"no cusp fits point {name}: the nearest of {len(found)} is "
-                            + "; ".join(why))
+            message = f"no cusp fits point {name}: the nearest of {len(found)} is " + "; ".join(why)
+            if all(len(ws) == 1 and ws[0].endswith(" mm)") and "(gate " in ws[0]
+                   for _, _, _, ws in rejected):
+                raise _NothingNear(self.machine.state.value, message)
+            raise self.fail(message)
         det, e, _, _ = fits[0]
         return det, e
 
@@ -894,7 +939,6 @@ class ImprovedRun(RunBase):
             nominal, measured, [inflation * c for c in covs], three, samples=UNCERTAINTY_SAMPLES,
             shared=[g for _, g in infos], shared_covariance=vtcp_cov)
         residual_mm = float(np.sqrt(np.mean(res ** 2))) if not three else 0.0
-        self._check_gates(unc_mm, unc_rad, residual_mm, len(points))
         cal = CameraCalibration(
             flange_R_camera=m.flange_R_camera, scale_px_per_mm=m.scale_px_per_mm,
             flange_p_vtcp=m.flange_p_vtcp, flange_T_view2=m.flange_T_view2,
@@ -908,13 +952,15 @@ class ImprovedRun(RunBase):
                    "consistency_statistic": consistency.statistic,
                    "consistency_threshold": consistency.threshold,
                    "distance_misfit_mm": consistency.misfit_mm, "inflation": inflation}
-        return CalibrationResult(
+        result = CalibrationResult(
             work_object=self.wobj.name, base_T_wobj=frame,
             points_mm={t.point.name: t.estimate for t in points},
             residuals_mm={t.point.name: float(r) for t, r in zip(points, res)},
             residual_mm=residual_mm, uncertainty_mm=unc_mm, uncertainty_rad=unc_rad,
             stats=self.stats, camera_calibration=cal, evidence=evidence,
             camera_steps_run=self.second is not None)
+        self._check_gates(result)
+        return result
 
     def _noise_so_far(self, done: list[_PointTrack]) -> float:
         """The per-image noise (px) the images so far show, at least the configured prior."""
@@ -972,8 +1018,11 @@ class ImprovedRun(RunBase):
                 f"{c.threshold:.1f} at significance {self.params.consistency_significance:g}, "
                 f"floor {self.params.consistency_floor_mm:.2f} mm); {who}")
 
-    def _check_gates(self, unc_mm: float, unc_rad: float, residual_mm: float, n: int) -> None:
+    def _check_gates(self, result: CalibrationResult) -> None:
         gates = self.params.accept
+        unc_mm, unc_rad, residual_mm = result.uncertainty_mm, result.uncertainty_rad, \
+            result.residual_mm
+        n = len(result.points_mm)
         missed = []
         if unc_mm > gates.max_uncertainty_mm:
             missed.append(f"uncertainty {unc_mm:.3f} mm > {gates.max_uncertainty_mm:.3f} mm "
@@ -986,8 +1035,9 @@ class ImprovedRun(RunBase):
             missed.append(f"residual {residual_mm:.3f} mm > {gates.max_residual_mm:.3f} mm "
                           "(accept.max_residual_mm)")
         if missed:
-            raise self.fail("the result misses the acceptance gates: " + "; ".join(missed) +
-                            "; the stored result is kept")
+            raise GateRefusal(self.machine.state.value,
+                              "the result misses the acceptance gates: " + "; ".join(missed) +
+                              "; the stored result is kept", result)
 
 
 def unit_weights(observations) -> np.ndarray:

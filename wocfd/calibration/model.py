@@ -112,6 +112,9 @@ class CalibrationParams:
     nominal_error_mm: float = 25.0
     nominal_error_rad: float = math.radians(8.0)
     nominal_tilt_rad: float = math.radians(3.0)
+    #: where nothing is found within those, the search widens up to this capture range
+    capture_mm: float = 50.0
+    capture_rad: float = math.radians(15.0)
     #: geometric consistency: significance of the test on the points' distances, and a misfit
     #: (mm) always accepted (a part may differ from its drawing by that much)
     consistency_significance: float = 0.001

@@ -29,6 +29,11 @@ def register(subparsers) -> None:
                    help="comma-separated procedures to run (default: improved,paper)")
     p.add_argument("--jobs", type=int, default=1, help="parallel worker processes (default 1)")
     p.add_argument("--json", metavar="FILE", help="also write every run's numbers to FILE")
+    p.add_argument("--adversarial", metavar="KINDS", nargs="?", const="all",
+                   help="run the adversarial set instead (--scenes cases of each kind: "
+                        "distractor, noisy, capture, bump, or 'all'); reports calibrated, "
+                        "refusals by reason, silent wrong answers, coverage and tightness of "
+                        "the bound, capture-range successes and robot time")
     p.set_defaults(func=run)
 
 
@@ -126,7 +131,141 @@ def _reason_kind(reason: str) -> str:
     return re.sub(r"\(?-?\d+(\.\d+)?(, -?\d+(\.\d+)?)*\)?( (mm|deg))?", "N", reason)
 
 
+#: a success is wrong when its true error exceeds this many times its bound, or this floor
+WRONG_FACTOR = 3.0
+WRONG_FLOOR_MM = 0.5
+
+
+def run_case(kind: str, seed: int) -> dict:
+    """One adversarial case (``wocfd.sim.adversarial``): its outcome, true errors and bound."""
+    from .. import geometry
+    from ..calibration.engine import GateRefusal, calibrate
+    from ..errors import CalibrationError
+    from ..sim.adversarial import adversarial_case
+    from ..sim.plugins import SimCamera, SimRobot
+    from ..sim.world import create_world, drop_world
+
+    case = adversarial_case(kind, seed)
+    out = {"kind": kind, "seed": seed, "note": case.note}
+
+    def once(scene, name, cached=None):
+        drop_world(name)
+        create_world(name, scene)
+        robot, camera = SimRobot(world=name), SimCamera(world=name)
+        robot.connect()
+        camera.open()
+        try:
+            return calibrate(robot, camera, scene.work_object_spec(),
+                             camera_calibration=cached), None
+        except GateRefusal as err:
+            return err.result, err
+        except CalibrationError as err:
+            return None, err
+        finally:
+            drop_world(name)
+
+    result, err = once(case.scene, f"adv-{kind}-{seed}")
+    scene = case.scene
+    if case.bumped is not None and err is None:
+        first = result
+        result, err = once(case.bumped, f"adv-{kind}-{seed}-b", first.camera_calibration)
+        scene = case.bumped
+        out["camera_moved_detected"] = bool(result is not None and result.camera_steps_run)
+    if result is not None:
+        pos, ang = geometry.frame_error(result.base_T_wobj, scene.work_object.base_T_wobj)
+        out.update(position_mm=pos, orientation_deg=math.degrees(ang),
+                   bound_mm=result.uncertainty_mm,
+                   bound_deg=math.degrees(result.uncertainty_rad),
+                   robot_time_s=result.stats.robot_time_s)
+    if err is None:
+        wrong = out["position_mm"] > max(WRONG_FLOOR_MM, WRONG_FACTOR * out["bound_mm"]) or \
+            out["orientation_deg"] > WRONG_FACTOR * out["bound_deg"]
+        out.update(outcome="silent wrong" if wrong else "calibrated")
+    else:
+        out.update(outcome="refused", reason=str(err))
+    return out
+
+
+def adversarial_report(runs: list[dict]) -> str:
+    """The adversarial table (Markdown), the bound's coverage and tightness over every run that
+    reached a frame (accepted or refused by the gates), and the refusals by reason."""
+    kinds = list(dict.fromkeys(r["kind"] for r in runs))
+    lines = ["| set | cases | calibrated | refused | silent wrong | robot time (s) mean |",
+             "|---|---|---|---|---|---|"]
+    for kind in kinds + ["all"]:
+        rs = [r for r in runs if kind in ("all", r["kind"])]
+        count = {o: sum(r["outcome"] == o for r in rs) for o in
+                 ("calibrated", "refused", "silent wrong")}
+        times = [r["robot_time_s"] for r in rs if r["outcome"] == "calibrated"]
+        mean_t = f"{np.mean(times):.1f}" if times else "-"
+        lines.append(f"| {kind} | {len(rs)} | {count['calibrated']} | {count['refused']} | "
+                     f"{count['silent wrong']} | {mean_t} |")
+    framed = [r for r in runs if "bound_mm" in r]
+    if framed:
+        pos = np.array([r["position_mm"] / r["bound_mm"] for r in framed])
+        ang = np.array([r["orientation_deg"] / r["bound_deg"] for r in framed])
+        lines += ["", f"Bound (95 %) over the {len(framed)} runs that reached a frame: true "
+                      f"position error inside it in {100 * np.mean(pos <= 1):.0f} %, orientation "
+                      f"{100 * np.mean(ang <= 1):.0f} %; p95 of error / bound: position "
+                      f"{np.percentile(pos, 95):.2f}, orientation {np.percentile(ang, 95):.2f}."]
+    capture = [r for r in runs if r["kind"] == "capture"]
+    if capture:
+        lines.append(f"Capture range (nominal up to 50 mm / 15 deg off): "
+                     f"{sum(r['outcome'] == 'calibrated' for r in capture)}/{len(capture)} "
+                     "calibrated.")
+    bumps = [r for r in runs if r["kind"] == "bump"]
+    if bumps:
+        lines.append(f"Camera bumps detected (camera steps re-run): "
+                     f"{sum(bool(r.get('camera_moved_detected')) for r in bumps)}/{len(bumps)}.")
+    refused = [r for r in runs if r["outcome"] == "refused"]
+    if refused:
+        lines += ["", "Refusals, by reason (set, seeds):"]
+        groups: dict[str, list[str]] = {}
+        for r in refused:
+            groups.setdefault(_reason_kind(r["reason"]), []).append(f"{r['kind']} {r['seed']}")
+        for reason, cases in sorted(groups.items(), key=lambda kv: -len(kv[1])):
+            lines.append(f"- {len(cases)} x {reason} ({', '.join(cases)})")
+    wrong = [r for r in runs if r["outcome"] == "silent wrong"]
+    for r in wrong:
+        lines.append(f"- SILENT WRONG: {r['kind']} {r['seed']} ({r['note']}): "
+                     f"{r['position_mm']:.3f} mm, {r['orientation_deg']:.4f} deg against a bound "
+                     f"of {r['bound_mm']:.3f} mm, {r['bound_deg']:.4f} deg")
+    return "\n".join(lines)
+
+
+def run_adversarial(args: argparse.Namespace) -> int:
+    from ..sim.adversarial import KINDS
+    kinds = list(KINDS) if args.adversarial == "all" else \
+        [k.strip() for k in args.adversarial.split(",") if k.strip()]
+    unknown = [k for k in kinds if k not in KINDS]
+    if unknown or not kinds:
+        print(f"wocfd bench: unknown adversarial set {unknown}; choose from {', '.join(KINDS)} "
+              "or all", file=sys.stderr)
+        return 2
+    jobs = [(k, args.seed + i) for k in kinds for i in range(args.scenes)]
+    t0 = time.perf_counter()
+    if args.jobs > 1:
+        with ProcessPoolExecutor(args.jobs) as pool:
+            runs = list(pool.map(run_case, *zip(*jobs)))
+    else:
+        runs = []
+        for n, (kind, seed) in enumerate(jobs, 1):
+            runs.append(run_case(kind, seed))
+            print(f"wocfd bench: {n}/{len(jobs)} {kind} {seed}: {runs[-1]['outcome']}",
+                  file=sys.stderr, flush=True)
+    wall = time.perf_counter() - t0
+    print(f"wocfd bench --adversarial {','.join(kinds)} --scenes {args.scenes} --seed "
+          f"{args.seed} ({wall:.0f} s wall)\n")
+    print(adversarial_report(runs))
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as f:
+            json.dump(runs, f, indent=1)
+    return 1 if any(r["outcome"] == "silent wrong" for r in runs) else 0
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.adversarial:
+        return run_adversarial(args)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     unknown = [m for m in methods if m not in METHODS]
     if unknown or not methods:
