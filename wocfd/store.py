@@ -7,7 +7,8 @@
       results/wobj-<id>/history/<run>.json     every frame ever stored for it, one file per run
       camera/<identity>.json                   the cached camera calibration per robot + camera
       audit/<run>/record.json                  what a run did: transitions, moves, timings
-      audit/<run>/<nnn>-<purpose>.png          every image it took
+      audit/<run>/<nnn>-<purpose>.png          every image it took, annotated
+      audit/<run>/<nnn>-<purpose>.raw.png      the same image as the camera delivered it
 
 Every file is written atomically (temporary file in the same directory, fsync, rename, fsync
 of the directory), so a crash at any moment leaves the previous version readable. Every JSON
@@ -27,13 +28,13 @@ import math
 import os
 import re
 import shutil
-import struct
+import stat
 import threading
 import time
-import zlib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -100,22 +101,60 @@ def dump_json(doc: Mapping[str, Any]) -> bytes:
     return (json.dumps(doc, indent=1, sort_keys=False, allow_nan=False) + "\n").encode()
 
 
+#: the largest store file read: results and camera calibrations are kilobytes, an audit
+#: record of a long run a few megabytes
+MAX_FILE_BYTES = {"audit": 64 * 1024 * 1024}
+MAX_SMALL_FILE_BYTES = 4 * 1024 * 1024
+
+
+def read_regular(path: Path, limit: int) -> bytes:
+    """The bytes of a regular file of at most ``limit`` bytes. Opened without blocking and
+    checked before reading, so a FIFO, a device (``/dev/zero``) or a huge file in the state
+    directory is an error at once, never a hang.
+
+    :raises FileNotFoundError: there is no such file
+    :raises StoreError: not a regular file, too large, or unreadable
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC | os.O_NOCTTY)
+    except FileNotFoundError:
+        raise
+    except OSError as err:
+        raise StoreError(f"{path}: cannot read: {err.strerror or err}") from err
+    try:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise StoreError(f"{path}: not a regular file")
+        if info.st_size > limit:
+            raise StoreError(f"{path}: too large ({info.st_size} bytes, at most {limit})")
+        chunks, total = [], 0
+        while True:
+            chunk = os.read(fd, 1 << 20)
+            if not chunk:
+                return b"".join(chunks)
+            total += len(chunk)
+            if total > limit:  # it grew while being read
+                raise StoreError(f"{path}: too large (more than {limit} bytes)")
+            chunks.append(chunk)
+    except OSError as err:
+        raise StoreError(f"{path}: cannot read: {err.strerror or err}") from err
+    finally:
+        os.close(fd)
+
+
 def read_json(path: Path, kind: str) -> dict[str, Any]:
     """A store file of ``kind``.
 
     :raises FileNotFoundError: there is no such file
     :raises StoreError: it is unreadable, not JSON, foreign, another kind or from a newer wocfd
     """
-    try:
-        raw = Path(path).read_bytes()
-    except FileNotFoundError:
-        raise
-    except OSError as err:
-        raise StoreError(f"{path}: cannot read: {err.strerror or err}") from err
+    raw = read_regular(path, MAX_FILE_BYTES.get(kind, MAX_SMALL_FILE_BYTES))
     try:
         doc = json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise StoreError(f"{path}: not a wocfd store file (not valid JSON: {err})") from err
+    except RecursionError as err:
+        raise StoreError(f"{path}: not a wocfd store file (JSON nested too deeply)") from err
     if not isinstance(doc, dict) or "wocfd_store" not in doc:
         raise StoreError(f"{path}: not a wocfd store file (no 'wocfd_store' version key)")
     version = doc["wocfd_store"]
@@ -143,27 +182,17 @@ def utc_now() -> str:
 
 # --- PNG -------------------------------------------------------------------------------------
 
-def encode_png(image: np.ndarray, level: int = 3) -> bytes:
-    """A PNG of a grey (H, W) or BGR (H, W, 3) uint8 image; zlib only, no imaging library."""
+def encode_png(image: np.ndarray) -> bytes:
+    """A PNG of a grey (H, W) or BGR (H, W, 3) uint8 image, through OpenCV's encoder."""
+    import cv2
+
     img = np.asarray(image)
     if img.dtype != np.uint8 or img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] != 3):
         raise ValueError(f"cannot encode a {img.dtype} image of shape {img.shape} as PNG")
-    if img.ndim == 3:
-        img = img[:, :, ::-1]  # BGR (OpenCV order) to RGB
-        colour = 2
-    else:
-        colour = 0
-    height, width = img.shape[:2]
-    rows = np.ascontiguousarray(img).reshape(height, -1)
-    raw = np.hstack([np.zeros((height, 1), np.uint8), rows]).tobytes()  # filter 0 per row
-
-    def chunk(tag: bytes, body: bytes) -> bytes:
-        return (struct.pack(">I", len(body)) + tag + body +
-                struct.pack(">I", zlib.crc32(tag + body) & 0xFFFFFFFF))
-
-    header = struct.pack(">IIBBBBB", width, height, 8, colour, 0, 0, 0)
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) +
-            chunk(b"IDAT", zlib.compress(raw, level)) + chunk(b"IEND", b""))
+    ok, data = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:
+        raise ValueError(f"OpenCV could not encode a {img.shape} image as PNG")
+    return data.tobytes()
 
 
 # --- records ---------------------------------------------------------------------------------
@@ -228,7 +257,7 @@ class Store:
     """
 
     def __init__(self, root: str | Path, *, keep_runs: int = 200, keep_days: float = 0.0,
-                 images: bool = True, housekeeping: bool = True):
+                 images: bool = True, housekeeping: bool = True, probe: bool = True):
         self.root = Path(root)
         self.keep_runs = keep_runs
         self.keep_days = keep_days
@@ -238,14 +267,26 @@ class Store:
         try:
             for sub in ("results", "camera", "audit"):
                 make_dirs(self.root / sub)
-            probe = self.root / f".probe-{os.getpid()}"
-            atomic_write(probe, b"")
-            probe.unlink()
         except OSError as err:
             raise StoreError(f"state directory {self.root}: not usable: "
                              f"{err.strerror or err}") from err
+        if probe:
+            problem = self.write_problem()
+            if problem:
+                raise StoreError(f"state directory {self.root}: not usable: {problem}")
         if housekeeping:  # only the process that owns the directory, once at its start
             self.housekeeping()
+
+    def write_problem(self) -> str:
+        """Why nothing can be written to the state directory now ("" when it can): a small
+        file is written, synced and removed, as a result would be."""
+        probe = self.root / f".probe-{os.getpid()}"
+        try:
+            atomic_write(probe, b"wocfd write probe\n" * 16)
+            probe.unlink()
+        except OSError as err:
+            return str(err.strerror or err)
+        return ""
 
     # results ---------------------------------------------------------------------------------
     def _wobj_dir(self, wobj: int) -> Path:
@@ -261,6 +302,10 @@ class Store:
             doc = read_json(path, "result")
         except FileNotFoundError:
             return None
+        return self._checked_result(doc, path, wobj)
+
+    @staticmethod
+    def _checked_result(doc: Mapping[str, Any], path: Path, wobj: int) -> StoredResult:
         result = _stored_result(doc, path)
         if result.work_object != int(wobj):
             raise StoreError(f"{path}: holds work object {result.work_object}, not {wobj}")
@@ -300,15 +345,20 @@ class Store:
             make_dirs(wdir / "history")
             atomic_write(wdir / "history" / f"{_SAFE.sub('_', run_id)}.json", data)
             current = wdir / "current.json"
-            self._aside_if_unreadable(current, "result")
+            self._aside_if_unreadable(current, "result",
+                                      lambda doc: self._checked_result(doc, current, wobj))
             atomic_write(current, data)
         return _stored_result(doc, current)
 
-    def _aside_if_unreadable(self, path: Path, kind: str) -> None:
-        if not path.exists():
+    def _aside_if_unreadable(self, path: Path, kind: str, check=None) -> None:
+        """Keep a file that wocfd cannot use before it is replaced: unreadable, foreign, or
+        with content ``check`` refuses (a non-rotation, NaN, another work object's id)."""
+        if not os.path.lexists(path):
             return
         try:
-            read_json(path, kind)
+            doc = read_json(path, kind)
+            if check is not None:
+                check(doc)
         except StoreError:
             _move_aside(path)
         except FileNotFoundError:
@@ -337,8 +387,13 @@ class Store:
         doc = {"wocfd_store": STORE_VERSION, "kind": "camera_calibration", "run_id": run_id,
                "time_utc": utc_now(), "devices": _jsonable(devices),
                "calibration": calibration.to_dict()}
+        def check(doc):
+            try:
+                CameraCalibration.from_dict(doc["calibration"])
+            except (KeyError, TypeError, ValueError) as err:
+                raise StoreError(f"{path}: not a valid camera calibration") from err
         with self._lock:
-            self._aside_if_unreadable(path, "camera_calibration")
+            self._aside_if_unreadable(path, "camera_calibration", check)
             atomic_write(path, dump_json(doc))
         return path
 
@@ -358,7 +413,7 @@ class Store:
             stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")
             return f"{stamp}-{verb.lower()}-w{int(wobj)}-{os.getpid()}-{self._run_counter}"
 
-    def begin_audit(self, run_id: str, meta: Mapping[str, Any]) -> "AuditRecord":
+    def begin_audit(self, run_id: str, meta: Mapping[str, Any]) -> AuditRecord:
         return AuditRecord(self, run_id, meta)
 
     def audit_runs(self) -> list[str]:
@@ -469,16 +524,31 @@ class AuditRecord:
                                       "reached": np.asarray(reached, float).tolist(),
                                       "duration_s": float(duration_s)})
 
-    def image(self, image: np.ndarray, stamp: float, purpose: str, detection: Any) -> None:
+    def image(self, image: np.ndarray, stamp: float, purpose: str, detection: Any,
+              raw: np.ndarray | None = None) -> None:
+        """One image: ``image`` as drawn for people, ``raw`` as taken (what a replay re-reads)."""
         with self._lock:
             self._images += 1
             entry = {"t_s": self._t(), "stamp": float(stamp), "purpose": purpose,
                      "detection": _jsonable(detection)}
             if self.store.images:
-                name = f"{self._images:03d}-{_SAFE.sub('_', purpose)[:40] or 'image'}.png"
-                atomic_write(self.dir / name, encode_png(image))
-                entry["file"] = name
+                stem = f"{self._images:03d}-{_SAFE.sub('_', purpose)[:40] or 'image'}"
+                atomic_write(self.dir / f"{stem}.png", encode_png(image))
+                entry["file"] = f"{stem}.png"
+                if raw is not None:
+                    atomic_write(self.dir / f"{stem}.raw.png", encode_png(raw))
+                    entry["raw_file"] = f"{stem}.raw.png"
             self.doc["images"].append(entry)
+
+    def robot_call(self, call: Mapping[str, Any]) -> None:
+        """One call the calibration made on the robot and its answer (a replay hands it back)."""
+        with self._lock:
+            self.doc.setdefault("robot_calls", []).append({"t_s": self._t(), **_jsonable(call)})
+
+    def note(self, key: str, value: Any) -> None:
+        """Keep ``value`` under ``key`` in the record (written with the next flush)."""
+        with self._lock:
+            self.doc[key] = _jsonable(value)
 
     def progress(self, fraction: float, message: str) -> None:
         with self._lock:
@@ -515,7 +585,7 @@ def _jsonable(value: Any) -> Any:
     if callable(to_dict):
         try:
             return _jsonable(to_dict())
-        except Exception:  # a broken to_dict must not lose the record
+        except Exception:  # noqa: BLE001 (a broken to_dict must not lose the record)
             pass
     if hasattr(value, "__dataclass_fields__"):
         return {k: _jsonable(getattr(value, k)) for k in value.__dataclass_fields__}

@@ -7,8 +7,11 @@ they would hold the GIL and delay every STATUS by milliseconds (measured: docs/b
 library costs a restart of this process, not the daemon.
 
 The parent sends (over a socket pair, ``multiprocessing.connection`` framing) ``("job",
-{...})``, ``("abort", reason)``, ``("log_level", level)`` and ``("shutdown", None)``; the worker
-sends ``("devices", {...})``, ``("progress", {...})`` and ``("finished", {...})``. The main
+{...})``, ``("abort", reason)``, ``("log_level", level)``, ``("preview", None)`` and
+``("shutdown", None)``; the worker sends ``("devices", {...})``, ``("progress", {...})``,
+``("finished", {...})`` and ``("frame", {...})``. A ``preview`` asks for one live-view frame
+(:mod:`wocfd.preview`): while idle the main thread grabs one, during a run the last image the
+run took is sent; at most one per ``preview.MIN_PERIOD_S``, and the robot never moves for it. The main
 thread connects the devices (with back-off), checks them while idle and runs one job at a
 time; a receiver thread takes the parent's messages, so an abort (and ``Robot.stop()``) gets
 through while a move blocks. When the parent goes away the worker aborts, stops the robot and
@@ -28,10 +31,11 @@ import time
 from multiprocessing.connection import Connection
 from typing import Any
 
-from . import __version__, geometry
+from . import __version__, geometry, preview
 from .config import Config
 from .errors import CalibrationAborted, CommandError, ErrorCode, StoreError, WocfdError
 from .logs import setup_logging
+from .replay import RecordingRobot, replay_inputs
 from .store import Store, camera_identity
 
 log = logging.getLogger("wocfd.worker")
@@ -44,14 +48,15 @@ HEALTH_PERIOD_S = 2.0
 
 
 def short(err: BaseException) -> str:
+    """The first line of an error: a reason is never cut (a cut one misleads)."""
     text = str(err).strip()
-    return (text.splitlines()[0] if text else type(err).__name__)[:120]
+    return text.splitlines()[0] if text else type(err).__name__
 
 
 def close_quietly(device) -> None:
     try:
         device.close()
-    except Exception as err:
+    except Exception as err:  # noqa: BLE001 (closing is best effort)
         log.warning("closing %s: %s", type(device).__name__, err)
 
 
@@ -68,7 +73,7 @@ def _drawer():
             return image
         try:
             return draw_detection(image, detection, target_px)
-        except Exception as err:  # a drawing bug must not fail a calibration
+        except Exception as err:  # noqa: BLE001 (a drawing bug must not fail a calibration)
             log.debug("draw_detection failed: %s", err)
             return image
     return draw
@@ -93,6 +98,7 @@ class WorkerJob:
     config: Config
     stored_base_T_wobj: Any = None
     stored_run_id: str = ""
+    origin: str = ""
     abort: threading.Event = dataclasses.field(default_factory=threading.Event)
     abort_reason: str = ""
     percent: int = 0
@@ -102,7 +108,7 @@ class WorkerJob:
 class _Observer:
     """The engine's observer: feeds the audit record and the parent's STATUS."""
 
-    def __init__(self, worker: "DeviceWorker", job: WorkerJob, audit, draw):
+    def __init__(self, worker: DeviceWorker, job: WorkerJob, audit, draw):
         self.worker = worker
         self.job = job
         self.audit = audit
@@ -122,7 +128,9 @@ class _Observer:
 
     def on_image(self, image, stamp: float, detection: Any, purpose: str) -> None:
         target = self.job.config.calibration.target_px
-        self.audit.image(self.draw(image, detection, target), stamp, purpose, detection)
+        self.audit.image(self.draw(image, detection, target), stamp, purpose, detection,
+                         raw=image)
+        self.worker.last_image = (image, stamp, detection, target, purpose)
 
     def on_progress(self, fraction: float, message: str) -> None:
         percent = int(max(0.0, min(1.0, float(fraction))) * 100)
@@ -140,7 +148,7 @@ class DeviceWorker:
         self.conn = conn
         self.store = Store(config.state_dir, keep_runs=config.audit.keep_runs,
                            keep_days=config.audit.keep_days, images=config.audit.images,
-                           housekeeping=False)
+                           housekeeping=False, probe=False)  # the daemon watches the disk
         self.robot = None
         self.camera = None
         self.robot_error = "not connected yet"
@@ -154,6 +162,11 @@ class DeviceWorker:
         self._send_lock = threading.Lock()
         self._reported = None
         self._draw = _drawer()
+        #: the live view: a frame was asked for; the last image a run took; frames sent
+        self.preview_wanted = threading.Event()
+        self.last_image: tuple | None = None
+        self._preview_seq = 0
+        self._preview_sent = 0.0
 
     # messages --------------------------------------------------------------------------------
     def send(self, kind: str, body: Any) -> None:
@@ -185,6 +198,12 @@ class DeviceWorker:
                 self.abort(body["reason"], body["run_id"])
             elif kind == "log_level":
                 logging.getLogger().setLevel(str(body).upper())
+            elif kind == "preview":
+                if self.job is not None:
+                    self.run_preview()
+                else:
+                    self.preview_wanted.set()
+                    self.wake.set()
             elif kind == "shutdown":
                 self.stopping.set()
                 self.wake.set()
@@ -207,7 +226,7 @@ class DeviceWorker:
         if robot is not None:
             try:  # at once, also in the middle of a move; the engine stops it again
                 robot.stop()
-            except Exception as err:
+            except Exception as err:  # noqa: BLE001 (the stop is best effort; the engine stops it again)
                 log.error("robot stop failed: %s", err)
 
     def report_devices(self) -> None:
@@ -219,6 +238,45 @@ class DeviceWorker:
 
     def progress(self, job: WorkerJob) -> None:
         self.send("progress", {"run_id": job.run_id, "percent": job.percent, "step": job.step})
+
+    # the live view ---------------------------------------------------------------------------
+    def _preview_due(self) -> bool:
+        now = time.monotonic()
+        if now - self._preview_sent < preview.MIN_PERIOD_S:
+            return False
+        self._preview_sent = now
+        self._preview_seq += 1
+        return True
+
+    def run_preview(self) -> None:
+        """During a run (receiver thread): the image the running step took last, if new."""
+        last = self.last_image
+        if last is None or not self._preview_due():
+            return
+        self.last_image = None
+        image, stamp, detection, target, purpose = last
+        try:
+            self.send("frame", preview.frame_message(
+                image, stamp, detection=detection, target_px=target, source="run",
+                purpose=purpose, seq=self._preview_seq))
+        except Exception as err:  # the live view must never disturb a run
+            log.debug("live view frame: %s", err)
+
+    def idle_preview(self) -> None:
+        """While idle (main thread, which owns the camera): grab one live frame if asked."""
+        if not self.preview_wanted.is_set() or self.camera is None or not self.camera.is_open:
+            return
+        wait = preview.MIN_PERIOD_S - (time.monotonic() - self._preview_sent)
+        if wait > 0.0:
+            time.sleep(wait)
+        self.preview_wanted.clear()
+        self._preview_due()
+        try:
+            self.send("frame", preview.live_frame(self.camera, self._preview_seq))
+        except Exception as err:
+            log.debug("live view frame: %s", err)
+            self.send("frame", {"jpeg": b"", "error": f"camera: {short(err)}",
+                                "seq": self._preview_seq, "source": "live"})
 
     # devices ---------------------------------------------------------------------------------
     def needs_connect(self) -> bool:
@@ -234,7 +292,7 @@ class DeviceWorker:
                 self.robot.connect()
                 self.robot_error = ""
                 log.info("robot connected (%s)", config.robot.get("driver"))
-            except Exception as err:
+            except Exception as err:  # noqa: BLE001 (any driver failure is a not-ready robot)
                 self.robot_error = short(err)
         if self.camera is None or not self.camera.is_open:
             try:
@@ -243,18 +301,19 @@ class DeviceWorker:
                 self.camera.open()
                 self.camera_error = ""
                 log.info("camera opened (%s)", config.camera.get("driver"))
-            except Exception as err:
+            except Exception as err:  # noqa: BLE001 (any driver failure is a not-ready camera)
                 self.camera_error = short(err)
         return not self.needs_connect()
 
     def health_check(self) -> None:
-        """Notice a lost robot or a robot fault while idle."""
+        """Notice a lost robot, a robot fault or a camera that delivers no frames while idle."""
+        self.camera_check()
         robot = self.robot
         if robot is None or not robot.connected:
             return
         try:
             state = robot.state()
-        except Exception as err:
+        except Exception as err:  # noqa: BLE001 (any driver failure is a lost robot)
             self.robot_error = f"lost: {short(err)}"
             log.error("robot %s", self.robot_error)
             close_quietly(robot)
@@ -264,6 +323,18 @@ class DeviceWorker:
         if text != self.robot_error:
             (log.warning if text else log.info)("robot %s", text or "fault cleared")
             self.robot_error = text
+
+    def camera_check(self) -> None:
+        camera = self.camera
+        if camera is None or not camera.is_open:
+            return
+        try:
+            text = camera.problem()
+        except Exception as err:  # a plugin bug: say so, do not stop the worker
+            text = f"camera health check failed: {short(err)}"
+        if text != self.camera_error:
+            (log.warning if text else log.info)("camera %s", text or "delivers frames again")
+            self.camera_error = text
 
     def close_devices(self) -> None:
         for device in (self.robot, self.camera):
@@ -287,6 +358,7 @@ class DeviceWorker:
                 self.health_check()
                 self.report_devices()
                 self.wake.wait(HEALTH_PERIOD_S)
+                self.idle_preview()
                 continue
             before = (self.robot_error, self.camera_error)
             up = self.connect_missing()
@@ -325,7 +397,8 @@ class DeviceWorker:
             spec = config.work_object(job.wobj)
             audit = self.store.begin_audit(job.run_id, {
                 "verb": job.verb, "work_object": {"id": spec.id, "name": spec.name},
-                "full": job.full, "wocfd_version": __version__, "config": config.source,
+                "full": job.full, "origin": job.origin, "wocfd_version": __version__,
+                "config": config.source,
                 "devices": {"robot": dict(config.robot), "camera": dict(config.camera)}})
             observer = _Observer(self, job, audit, self._draw)
             outcome = self.calibrate(job, config, spec, observer)
@@ -346,14 +419,13 @@ class DeviceWorker:
             message = f"internal error: {type(err).__name__}: {err}"
         if code is not None and job.abort.is_set():
             code, message = ErrorCode.ABORTED, f"aborted: {job.abort_reason or 'abort'}"
-        if code is not None:
-            if audit is not None:
-                try:
-                    audit.finish("ABORTED" if code is ErrorCode.ABORTED else "FAILED",
-                                 code=code, message=message,
-                                 timings={"total_s": time.monotonic() - t0})
-                except Exception as err:
-                    log.error("could not finish the audit record: %s", err)
+        if code is not None and audit is not None:
+            try:
+                audit.finish("ABORTED" if code is ErrorCode.ABORTED else "FAILED",
+                             code=code, message=message,
+                             timings={"total_s": time.monotonic() - t0})
+            except Exception as err:  # noqa: BLE001 (the run's outcome still goes out)
+                log.error("could not finish the audit record: %s", err)
         try:
             self.store.prune_audit(keep={job.run_id})
         except OSError as err:
@@ -361,6 +433,12 @@ class DeviceWorker:
         self.job = None
         if code is ErrorCode.CAMERA_ERROR and self.camera is not None:
             close_quietly(self.camera)  # a camera that failed once is opened afresh
+        finished = getattr(self.robot, "run_finished", None)
+        if finished is not None:  # a robot whose own program moves is told the run ended
+            try:
+                finished(job.wobj, code, message)
+            except Exception as err:
+                log.error("telling the robot the run ended: %s", err)
         self.send("finished", {"run_id": job.run_id, "code": code, "message": message,
                                **outcome.get("verify", {})})
 
@@ -385,8 +463,10 @@ class DeviceWorker:
             raise CommandError(ErrorCode.NOT_READY, "robot or camera not ready")
         if job.abort.is_set():
             raise CalibrationAborted("START", job.abort_reason or "aborted")
-        result = engine(self.robot, self.camera, spec, config.calibration,
-                        camera_calibration=cached, observer=observer, abort=job.abort,
+        observer.audit.note("replay", replay_inputs(spec, config.calibration, cached))
+        result = engine(RecordingRobot(self.robot, observer.audit), self.camera, spec,
+                        config.calibration, camera_calibration=cached, observer=observer,
+                        abort=job.abort,
                         camera_moved="fail" if job.verb == "VERIFY" else "recalibrate")
         summary = result.to_dict()
         if job.verb == "VERIFY":
