@@ -56,6 +56,9 @@ MAX_MISFIT = 0.05
 NEAR_CUSP_PX = 120.0
 MAX_DEPTH_RATIO_Q = 0.3
 FAR_FROM_CENTRE_FRACTION = 0.35
+#: the six +-d moves of step A (axis, sign) in an order whose every step but the first is a
+#: diagonal of d sqrt 2 instead of a 2d reversal (each + before its -, for the prediction)
+JACOBIAN_MOVE_ORDER = ((2, 1.0), (0, 1.0), (1, 1.0), (0, -1.0), (1, -1.0), (2, -1.0))
 #: centring the anchor on a configured target pixel: done within this, at most this many
 #: moves, never further than this fraction of the image diagonal, and a failure beyond
 CENTRE_TOL_PX = 0.5
@@ -436,15 +439,15 @@ class ImprovedRun(RunBase):
         """Central differences of +-d flange translations along base x, y, z around ``p0``."""
         d = self.params.orientation_step_mm
         u_plus, u_minus = np.zeros((3, 2)), np.zeros((3, 2))
-        for k in range(3):
-            for sign, store in ((1.0, u_plus), (-1.0, u_minus)):
-                target = p0.copy()
-                target[:3, 3] += sign * d * np.eye(3)[k]
-                self.move_to(target, "a camera-orientation move")
-                # +d: the shift is unknown yet; -d: the mirror image of +d.
-                predicted = u0 if sign > 0 else 2.0 * u0 - u_plus[k]
-                store[k] = self.look("the anchor feature", predicted=predicted,
-                                     gate_px=self.probe_gate())
+        for k, sign in JACOBIAN_MOVE_ORDER:
+            store = u_plus if sign > 0 else u_minus
+            target = p0.copy()
+            target[:3, 3] += sign * d * np.eye(3)[k]
+            self.move_to(target, "a camera-orientation move")
+            # +d: the shift is unknown yet; -d: the mirror image of +d.
+            predicted = u0 if sign > 0 else 2.0 * u0 - u_plus[k]
+            store[k] = self.look("the anchor feature", predicted=predicted,
+                                 gate_px=self.probe_gate())
         return steps.central_difference_jacobian(d, np.eye(3), u0, u_plus, u_minus)
 
     def _centre_anchor(self, p0: np.ndarray, u0: np.ndarray, jac: np.ndarray,
@@ -496,7 +499,9 @@ class ImprovedRun(RunBase):
         # error (small offsets, where the local model is exact).
         view1_R = o.view1_pose[:3, :3].copy()
         gate = servo_gate_px(o.scale_px_per_mm, p.feature_gate_mm)
-        for angle in (p.vtcp_rotation_rad, 0.0):
+        # (Not back to view 1 afterwards: step C goes to view 2 from the turned pose, which
+        # saves a 90 deg move; the first image already is the anchor at view 1.)
+        for angle in (p.vtcp_rotation_rad,):
             r = view1_R @ geometry.axis_angle_to_matrix(axis, angle)
             target = geometry.make_transform(r, anchor - r @ vtcp)
             self.move_to(target, "a virtual-TCP turn")
@@ -539,9 +544,14 @@ class ImprovedRun(RunBase):
         self.model = CameraModel(o.target_px, o.scale_px_per_mm, o.flange_R_camera, o.camera,
                                  b.flange_p_vtcp, b.view1_base_R_flange, np.eye(4), o.depth_mm)
         self._choose_second_view()
-        start = self.pose.copy()
-        target = self._move_in_view(lambda: start @ self.model.flange_T_view2, 2,
-                                    "the second view")
+        try:
+            target = self.model.pose_for(b.base_p_anchor, 2)
+            self.move_to(target, "the second view")
+        except UnreachableError as err:
+            log.info("view 2 out of reach from the turned pose (%s); going through view 1", err)
+            self.move_to(self.model.pose_for(b.base_p_anchor, 1), "back to view 1")
+            target = self._move_in_view(lambda: self.model.pose_for(b.base_p_anchor, 2), 2,
+                                        "the second view")
         gate = SECOND_VIEW_GATE_FACTOR * servo_gate_px(o.scale_px_per_mm, p.feature_gate_mm)
         predicted = o.target_px + self._model_offset(o.camera, target, b.flange_p_vtcp,
                                                      b.base_p_anchor)
@@ -875,9 +885,10 @@ class ImprovedRun(RunBase):
                     identity.RAY_FIT_FRACTION * float(np.linalg.norm(e))
                 if ray > limit:
                     why.append(f"off the rays of {name}'s earlier images by {ray:.1f} px")
-            slack = identity.TWO_VIEW_DISTANCE_SLACK_MM if both else \
-                identity.SINGLE_VIEW_DISTANCE_SLACK_MM + \
-                identity.SINGLE_VIEW_DISTANCE_FRACTION * radius_mm
+            slack = (identity.TWO_VIEW_DISTANCE_SLACK_MM if both else
+                     identity.SINGLE_VIEW_DISTANCE_SLACK_MM +
+                     identity.SINGLE_VIEW_DISTANCE_FRACTION * radius_mm) + \
+                identity.DISTANCE_NOISE_FACTOR * noise / m.scale_px_per_mm
             misfit, other = identity.distance_misfit_mm(x, track.point.nominal_mm, measured)
             if misfit > slack:
                 why.append(f"its distance to {other} is {misfit:.1f} mm off the part's (either "

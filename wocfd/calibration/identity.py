@@ -35,6 +35,8 @@ SINGLE_VIEW_DISTANCE_SLACK_MM = 2.0
 SINGLE_VIEW_DISTANCE_FRACTION = 0.05
 #: slack (mm) of a candidate's distance once two views have seen it
 TWO_VIEW_DISTANCE_SLACK_MM = 1.0
+#: plus this many times the per-image noise in mm (a noisy robot measures noisy distances)
+DISTANCE_NOISE_FACTOR = 6.0
 #: how well a candidate must fit the rays of its point's earlier images: px, plus a multiple of
 #: the per-image noise seen so far, plus a fraction of its offset from the target pixel (the
 #: local camera model is affine, exact only near it)

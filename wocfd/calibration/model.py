@@ -87,10 +87,12 @@ class CalibrationParams:
     #: the image pixel whose line of sight carries the virtual TCP; None = wherever the anchor
     #: cusp is in the first image (saves centring moves; any pixel works)
     target_px: tuple[float, float] | None = None
-    #: translation of each camera-orientation move (step A), +- along base x, y and z
-    orientation_step_mm: float = 20.0
-    #: rotation about the line of sight used to find the virtual TCP (step B)
-    vtcp_rotation_rad: float = math.radians(90.0)
+    #: translation of each camera-orientation move (step A), +- along base x, y and z (15 mm:
+    #: the same accuracy as 20 on the benchmark, 0.25 s less robot time)
+    orientation_step_mm: float = 15.0
+    #: rotation about the line of sight used to find the virtual TCP (step B); 60 deg measures
+    #: the line 1.4x less precisely than 90 deg and saves about 1 s (docs/benchmarks.md)
+    vtcp_rotation_rad: float = math.radians(60.0)
     #: tilt between the two views (step C)
     second_view_tilt_rad: float = math.radians(45.0)
     #: view 2 must see the part plane within this angle of its normal
