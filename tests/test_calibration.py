@@ -116,7 +116,8 @@ def test_a_cached_camera_calibration_skips_the_camera_steps():
     rec = Recorder()
     again = calibrate(robot, camera, scene.work_object_spec(),
                       camera_calibration=first.camera_calibration, observer=rec)
-    assert rec.transitions[:2] == [("IDLE", "CAMERA_CHECK"), ("CAMERA_CHECK", "POINTS")]
+    assert rec.transitions == [("IDLE", "POINTS"), ("POINTS", "CAMERA_CHECK"),
+                               ("CAMERA_CHECK", "FRAME"), ("FRAME", "DONE")]
     assert again.stats.robot_time_s < 0.7 * first.stats.robot_time_s
     pos, ang = errors(again, scene)
     assert pos < 0.12 and ang < 0.08

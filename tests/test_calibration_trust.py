@@ -112,8 +112,7 @@ def test_a_bumped_camera_is_detected_by_cal_and_verify():
     same = calibrate(*cell(scene.replace(seed=9), "same"), scene.work_object_spec(),
                      camera_calibration=first.camera_calibration)
     assert not same.camera_steps_run
-    assert [t[:2] for t in same.transitions[:2]] == [("IDLE", "CAMERA_CHECK"),
-                                                     ("CAMERA_CHECK", "POINTS")]
+    assert [t[1] for t in same.transitions] == ["POINTS", "CAMERA_CHECK", "FRAME", "DONE"]
     bumped = bump_camera(scene, 0.1, 0.1, [1.0, 0.3, 0.0], seed=10)
     again = honest_or_refused(bumped, camera_calibration=first.camera_calibration, name="bumped")
     assert again.camera_steps_run                          # CAL fell back to the camera steps

@@ -20,15 +20,17 @@ def test_a_full_pass():
                     CalState.POINTS, CalState.FRAME, CalState.DONE]
 
 
-def test_cached_camera_is_checked_then_goes_to_the_points():
+def test_cached_camera_goes_to_the_points_then_checks_the_camera():
     m = CalibrationMachine()
-    assert m.fire(CalEvent.START_WITH_CAMERA) is CalState.CAMERA_CHECK
-    assert m.fire(CalEvent.STEP_DONE) is CalState.POINTS
+    assert m.fire(CalEvent.START_WITH_CAMERA) is CalState.POINTS
+    assert m.fire(CalEvent.CHECK_CAMERA) is CalState.CAMERA_CHECK
+    assert m.fire(CalEvent.STEP_DONE) is CalState.FRAME
 
 
 def test_a_moved_camera_falls_back_to_the_camera_steps():
     m = CalibrationMachine()
     m.fire(CalEvent.START_WITH_CAMERA)
+    m.fire(CalEvent.CHECK_CAMERA)
     assert m.fire(CalEvent.CAMERA_MOVED) is CalState.CAMERA_ORIENTATION
 
 

@@ -100,11 +100,12 @@ CACHED_VTCP_SIGMA_MM = 0.03
 #: the camera check: at most this many moves to centre a cusp, then the cusp may move this
 #: many sigma of the expected scatter, and never less than this (px)
 CAMERA_CHECK_CENTRING_MOVES = 3
-#: the check's turn: a moved line shows as 2 sin(turn/2) times its shift; 45 deg is 0.77x at
-#: half the time of 90 deg
-CAMERA_CHECK_TURN_RAD = math.radians(45.0)
+#: the check's turn: a moved line shows as 2 sin(turn/2) times its shift; 30 deg is 0.52x at
+#: a third of the time of 90 deg (a 0.1 deg / 0.1 mm bump still moves the cusp ~2x the limit)
+CAMERA_CHECK_TURN_RAD = math.radians(30.0)
 CAMERA_CHECK_SIGMAS = 4.0
 CAMERA_CHECK_MIN_PX = 0.4
+CAMERA_CHECK_NOISE_SIGMAS = 2.0
 #: the gate of a point's later images, relative to the first's
 LATER_GATE_SLACK = 1.5
 #: each step of a widening search multiplies the gate by this
@@ -204,7 +205,8 @@ class CameraModel:
 @dataclass(frozen=True, eq=False)
 class CameraCheck:
     """CAMERA_CHECK: how far a centred cusp moved in a turn about the cached line of sight,
-    the limit the model's own uncertainty allows, and the line's shift that implies (mm)."""
+    the limit the model's own uncertainty allows, and the line's shift (mm) that the move
+    implies beyond the check's own noise."""
 
     shift_px: float
     limit_px: float
@@ -309,7 +311,7 @@ class ImprovedRun(RunBase):
         return {CalState.CAMERA_ORIENTATION: self._step_orientation,
                 CalState.VIRTUAL_TCP: self._step_virtual_tcp,
                 CalState.SECOND_VIEW: self._step_second_view,
-                CalState.CAMERA_CHECK: self._step_cached_camera,
+                CalState.CAMERA_CHECK: self._step_camera_check,
                 CalState.POINTS: self._step_points,
                 CalState.FRAME: self._step_frame}
 
@@ -326,10 +328,8 @@ class ImprovedRun(RunBase):
         tilt = math.degrees(geometry.rotation_angle(self.second.flange_T_view2[:3, :3]))
         return f"view 2 tilted {tilt:.0f} deg"
 
-    def _step_cached_camera(self) -> str | None:
-        self.model = self.use_cached_camera()
-        self.camera_check = self.check_camera()
-        c = self.camera_check
+    def _step_camera_check(self) -> str | None:
+        c = self.camera_check = self.check_camera()
         summary = (f"cached camera model: the centred cusp moved {c.shift_px:.2f} px in a "
                    f"{math.degrees(c.turn_rad):.0f} deg turn about the line of sight (limit "
                    f"{c.limit_px:.2f} px)")
@@ -339,12 +339,19 @@ class ImprovedRun(RunBase):
             raise self.fail("camera moved since its calibration; run CAL,n,FULL (" + summary + ")")
         log.warning("camera moved since its calibration (%s): running the camera steps", summary)
         self.model = None
+        self.points = None
         self.machine.fire(CalEvent.CAMERA_MOVED, summary)
         return None
 
-    def _step_points(self) -> str:
+    def _step_points(self) -> str | None:
+        if self.model is None:                   # a cached camera calibration, not checked yet
+            self.model = self.use_cached_camera()
         self.points = self.measure_points()
-        return f"{len(self.points.points)} points measured"
+        summary = f"{len(self.points.points)} points measured"
+        if self.second is None and self.camera_check is None:
+            self.machine.fire(CalEvent.CHECK_CAMERA, summary)
+            return None
+        return summary
 
     def _step_frame(self) -> str:
         self.result = self.fit_frame()
@@ -660,13 +667,15 @@ class ImprovedRun(RunBase):
         return self.model
 
     def check_camera(self) -> CameraCheck:
-        """Does the cached model still predict what the camera sees? Centre any cusp on the
-        target pixel, turn about the line of sight through the virtual TCP: a point on the
-        line of sight stays on it at any depth, so the cusp stays on the target pixel unless
-        the line has moved in the flange (a bumped camera; a roll about the line itself, or a
-        shift along it, moves nothing that matters)."""
+        """Does the cached model still predict what the camera sees? With the last point (or
+        any cusp) centred on the target pixel, turn about the line of sight through the virtual
+        TCP: a point on the line of sight stays on it at any depth, so the cusp stays on the
+        target pixel unless the line has moved in the flange (a bumped camera; a roll about the
+        line itself, or a shift along it, moves nothing that matters). Done after the points,
+        where the robot already is: one move."""
         m, p = self.model, self.params
-        e = self.look("a cusp for the camera check") - m.target_px
+        e = self.look("a cusp for the camera check", predicted=m.target_px,
+                      gate_px=servo_gate_px(m.scale_px_per_mm, p.feature_gate_mm)) - m.target_px
         for _ in range(CAMERA_CHECK_CENTRING_MOVES):
             if np.linalg.norm(e) < p.servo_tolerance_px:
                 break
@@ -704,7 +713,10 @@ class ImprovedRun(RunBase):
         here = geometry.make_transform(self.pose[:3, :3])
         self.view = min((1, 2), key=lambda v: geometry.rotation_between(
             here, geometry.make_transform(self.model.view_R(v))))
-        return CameraCheck(shift, limit, abs(turn), shift / lever)
+        noise = math.hypot(math.sqrt(2.0) * sigma_px, lever * lateral)
+        # what two sigma of noise do not explain counts as a real shift of the line
+        beyond = math.sqrt(max(0.0, shift ** 2 - (CAMERA_CHECK_NOISE_SIGMAS * noise) ** 2))
+        return CameraCheck(shift, limit, abs(turn), beyond / lever)
 
     # --- D --------------------------------------------------------------------------------
     def _tracks(self) -> list[_PointTrack]:
@@ -785,6 +797,11 @@ class ImprovedRun(RunBase):
             if np.linalg.norm(obs.offset_px) < tolerance:
                 good[view] = True
         gate = servo_gate_px(m.scale_px_per_mm, p.feature_gate_mm)
+        if not track.observations and not done and self.second is None:
+            # A cached camera's first point is often in view where the robot starts (the
+            # search pose): look before moving, which saves the first move.
+            estimate, radius = self._look_from_here(track, estimate, predicted, radius, capture,
+                                                    gate, good, tolerance)
         moves = 0
         while not (good[1] and good[2]):
             view = self.view if not good[self.view] else 3 - self.view
@@ -816,6 +833,25 @@ class ImprovedRun(RunBase):
                 track.observations, m.flange_p_vtcp, m.camera,
                 weights=offset_weights([o.offset_px for o in track.observations]), prior=prior)
         track.estimate = estimate
+
+    def _look_from_here(self, track, estimate, predicted, radius, capture, gate, good,
+                        tolerance):
+        m = self.model
+        view = next((v for v in (1, 2) if geometry.rotation_between(
+            self.pose, geometry.make_transform(m.view_R(v))) < VIEW_MATCH_RAD), 0)
+        try:
+            e, radius = self._look_point(track, [], view, estimate, predicted,
+                                         max(radius, gate / m.scale_px_per_mm), capture)
+        except CalibrationError as err:
+            log.info("point %s not measured from the start pose (%s)", track.point.name,
+                     err.reason)
+            return estimate, radius
+        # It steers the first move only: far from the target pixel the affine model is too
+        # rough for the point's least squares (and for the noise estimate).
+        estimate, _ = steps.triangulate([steps.Observation(self.pose.copy(), e)],
+                                        m.flange_p_vtcp, m.camera,
+                                        prior=(estimate, POINT_PRIOR_SIGMA_MM))
+        return estimate, radius
 
     def _look_point(self, track: _PointTrack, done: list[_PointTrack], view: int,
                     estimate: np.ndarray, predicted: np.ndarray, radius_mm: float,
@@ -853,7 +889,9 @@ class ImprovedRun(RunBase):
             self.stats.images += 1
             self._notify("on_image", frame.image, frame.stamp, chosen,
                          f"point {track.point.name}")
-        track.appearance.setdefault(view, Appearance.of(chosen))
+        seen, ref = Appearance.of(chosen), track.appearance.get(view)
+        if ref is None or seen.min_leg_px > ref.min_leg_px:      # keep the best-measured look
+            track.appearance[view] = seen
         return offset, radius_mm
 
     def _choose(self, track: _PointTrack, done: list[_PointTrack], view: int, found,

@@ -47,18 +47,28 @@ RAY_FIT_FRACTION = 0.03
 #: on sharp cusps; the margin covers short, truncated legs)
 OPENING_TOL_RAD = math.radians(8.0)
 BISECTOR_TOL_RAD = math.radians(12.0)
+#: a detection whose shorter leg is shorter than this (px) has an uncertain opening (a leg cut
+#: by the image border or another shape): its appearance decides nothing
+APPEARANCE_MIN_LEG_PX = 85.0
 
 
 @dataclass(frozen=True)
 class Appearance:
-    """What a cusp looks like in one view: opening and bisector direction (rad, image)."""
+    """What a cusp looks like in one view: opening and bisector direction (rad, image), and
+    the shorter leg's length (px), which says how well they are measured."""
 
     opening_rad: float
     bisector_rad: float
+    min_leg_px: float = math.inf
 
     @classmethod
     def of(cls, detection) -> "Appearance":
-        return cls(float(detection.opening_rad), float(detection.bisector_rad))
+        return cls(float(detection.opening_rad), float(detection.bisector_rad),
+                   float(min(detection.legs_px)))
+
+    @property
+    def reliable(self) -> bool:
+        return self.min_leg_px >= APPEARANCE_MIN_LEG_PX
 
     def misfit(self, other: "Appearance") -> tuple[float, float]:
         """(opening difference, bisector difference) in rad, the latter wrapped to 0..pi."""
@@ -67,6 +77,9 @@ class Appearance:
         return d_open, d_bis
 
     def matches(self, other: "Appearance") -> bool:
+        """Could be the same cusp; always, when either is not :attr:`reliable`."""
+        if not (self.reliable and other.reliable):
+            return True
         d_open, d_bis = self.misfit(other)
         return d_open <= OPENING_TOL_RAD and d_bis <= BISECTOR_TOL_RAD
 

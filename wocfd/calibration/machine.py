@@ -20,7 +20,7 @@ class CalState(str, enum.Enum):
     CAMERA_ORIENTATION = "CAMERA_ORIENTATION"   # paper II-A
     VIRTUAL_TCP = "VIRTUAL_TCP"                 # paper II-B 1-4
     SECOND_VIEW = "SECOND_VIEW"                 # paper II-B 5
-    CAMERA_CHECK = "CAMERA_CHECK"               # a cached camera calibration, checked first
+    CAMERA_CHECK = "CAMERA_CHECK"               # a cached camera calibration: still right?
     POINTS = "POINTS"                           # paper II-C, II-D
     FRAME = "FRAME"                             # paper II-E
     DONE = "DONE"
@@ -30,7 +30,8 @@ class CalState(str, enum.Enum):
 
 class CalEvent(str, enum.Enum):
     START = "START"                       # no camera calibration yet: begin with step A
-    START_WITH_CAMERA = "START_WITH_CAMERA"  # cached camera calibration: check it first
+    START_WITH_CAMERA = "START_WITH_CAMERA"  # cached camera calibration: go to the points
+    CHECK_CAMERA = "CHECK_CAMERA"         # points measured with the cache: check the camera
     CAMERA_MOVED = "CAMERA_MOVED"         # the cached camera model no longer fits: redo A-C
     STEP_DONE = "STEP_DONE"
     FAIL = "FAIL"
@@ -43,8 +44,9 @@ WORKING_STATES: Final = (CalState.CAMERA_ORIENTATION, CalState.VIRTUAL_TCP, CalS
 
 TRANSITIONS: Final[Mapping[tuple[CalState, CalEvent], CalState]] = {
     (CalState.IDLE, CalEvent.START): CalState.CAMERA_ORIENTATION,
-    (CalState.IDLE, CalEvent.START_WITH_CAMERA): CalState.CAMERA_CHECK,
-    (CalState.CAMERA_CHECK, CalEvent.STEP_DONE): CalState.POINTS,
+    (CalState.IDLE, CalEvent.START_WITH_CAMERA): CalState.POINTS,
+    (CalState.POINTS, CalEvent.CHECK_CAMERA): CalState.CAMERA_CHECK,
+    (CalState.CAMERA_CHECK, CalEvent.STEP_DONE): CalState.FRAME,
     (CalState.CAMERA_CHECK, CalEvent.CAMERA_MOVED): CalState.CAMERA_ORIENTATION,
     (CalState.CAMERA_ORIENTATION, CalEvent.STEP_DONE): CalState.VIRTUAL_TCP,
     (CalState.VIRTUAL_TCP, CalEvent.STEP_DONE): CalState.SECOND_VIEW,
