@@ -93,8 +93,9 @@ class CalibrationParams:
     #: rotation about the line of sight used to find the virtual TCP (step B); 60 deg measures
     #: the line 1.4x less precisely than 90 deg and saves about 1 s (docs/benchmarks.md)
     vtcp_rotation_rad: float = math.radians(60.0)
-    #: tilt between the two views (step C)
-    second_view_tilt_rad: float = math.radians(45.0)
+    #: tilt between the two views (step C); 40 deg: 12 % less depth precision than 45, 0.3 s
+    #: less robot time, within the accuracy targets (docs/benchmarks.md)
+    second_view_tilt_rad: float = math.radians(40.0)
     #: view 2 must see the part plane within this angle of its normal
     max_view_angle_rad: float = math.radians(55.0)
     #: a view counts as centred when the feature is this close to the target pixel
