@@ -301,6 +301,7 @@ class ImprovedRun(RunBase):
         self.first_image: np.ndarray | None = None    # the anchor's first image
         self.camera_moved_action = "recalibrate"      # or "fail" (VERIFY)
         self.camera_check: CameraCheck | None = None  # the cached model's check
+        self.start_pose: np.ndarray | None = None     # where a cached run started
 
     def _start(self) -> tuple[CalEvent, str]:
         if self.cached is None:
@@ -338,6 +339,9 @@ class ImprovedRun(RunBase):
         if self.camera_moved_action == "fail":
             raise self.fail("camera moved since its calibration; run CAL,n,FULL (" + summary + ")")
         log.warning("camera moved since its calibration (%s): running the camera steps", summary)
+        # from where the run started (the search pose): the camera steps' moves are planned
+        # for a cusp in view there, not for wherever the last point left the robot
+        self.move_to(self.start_pose, "back to the start for the camera steps")
         self.model = None
         self.points = None
         self.machine.fire(CalEvent.CAMERA_MOVED, summary)
@@ -402,6 +406,8 @@ class ImprovedRun(RunBase):
             causes.append(f"the anchor is {off:.0f} px from the image centre, where lens "
                           "distortion and perspective bend the motion (teach a search_pose that "
                           "shows a cusp near the centre, or set target_px)")
+        causes.append("very noisy images or a robot that repeats worse than about 0.2 mm "
+                      f"(the {self.params.orientation_step_mm:.0f} mm moves are then too short)")
         causes.append("strong lens distortion (k1 of 0.15 or more)")
         causes.append("a feature that moves, or a mirrored image")
         return "; ".join(causes)
@@ -657,6 +663,7 @@ class ImprovedRun(RunBase):
             self.current_pose()
             view1_R = (self.pose[:3, :3].copy() if cal.view1_base_R_flange is None else
                        np.asarray(cal.view1_base_R_flange, dtype=float))
+        self.start_pose = self.pose.copy()
         self.model = CameraModel(np.asarray(cal.target_px, dtype=float), scale, flange_R_camera,
                                  cam, np.asarray(cal.flange_p_vtcp, dtype=float), view1_R,
                                  np.eye(4), depth_mm)
