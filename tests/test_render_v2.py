@@ -172,9 +172,9 @@ def test_clutter_keeps_its_distance_and_its_lookalike_has_a_designated_shape():
 # --- feature style ---------------------------------------------------------------------------
 
 def test_a_rounded_vertex_is_lighter_at_the_tip_and_still_found_where_the_legs_meet():
-    # (0.3 mm is about where the detector's sharpness check starts to refuse narrow cusps)
+    # 0.5 mm: the detector once refused this narrow cusp as "not sharp" (from 0.4 mm on)
     sharp, round_ = scene_with(), scene_with(work_object={"feature_style":
-                                                          {"vertex_radius_mm": 0.3}})
+                                                          {"vertex_radius_mm": 0.5}})
     t = view(sharp, distance=200.0)
     where = truth(sharp, t)
     a, b = render(sharp, t, features={"origin": [0, 0, 0]}), \
@@ -183,7 +183,7 @@ def test_a_rounded_vertex_is_lighter_at_the_tip_and_still_found_where_the_legs_m
     assert b[v - 2:v + 3, u - 2:u + 3].astype(float).mean() > \
         a[v - 2:v + 3, u - 2:u + 3].astype(float).mean() + 3.0
     assert np.linalg.norm(found(b, where) - where) < 0.1
-    area = cusp_outline_mm("origin", 0.3)
+    area = cusp_outline_mm("origin", 0.5)
     assert np.linalg.norm(area, axis=1).min() > 0.1            # no outline point at the vertex
 
 

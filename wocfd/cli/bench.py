@@ -49,7 +49,7 @@ def run_one(seed: int, method: str) -> dict:
     scene = random_scenes.random_scene(seed)
     name = f"bench-{seed}-{method}"
     drop_world(name)
-    create_world(name, scene)
+    world = create_world(name, scene)
     robot, camera = SimRobot(world=name), SimCamera(world=name)
     robot.connect()
     camera.open()
@@ -62,7 +62,11 @@ def run_one(seed: int, method: str) -> dict:
     finally:
         drop_world(name)
     pos, ang = geometry.frame_error(result.base_T_wobj, scene.work_object.base_T_wobj)
+    tool = world.score(result.base_T_wobj,
+                       result.camera_calibration.view1_base_R_flange)["tool_point_error"]
     s = result.stats
+    out.update(tool_points_max_mm=tool["calibrated"]["points_max_mm"],
+               tool_grid_mean_mm=tool["calibrated"]["grid_mean_mm"])
     out.update(ok=True, position_mm=pos, orientation_deg=math.degrees(ang), moves=s.moves,
                images=s.images, servo_iterations=s.servo_iterations, robot_time_s=s.robot_time_s,
                compute_time_s=s.compute_time_s,
@@ -80,6 +84,8 @@ def _stats(values: list[float]) -> tuple[float, float, float]:
 ROWS = [
     ("position error (mm)", "position_mm", "{:.4f}"),
     ("orientation error (deg)", "orientation_deg", "{:.4f}"),
+    ("tool-point error, designated points, max per run (mm)", "tool_points_max_mm", "{:.4f}"),
+    ("tool-point error, 5x5 grid, mean per run (mm)", "tool_grid_mean_mm", "{:.4f}"),
     ("moves", "moves", "{:.1f}"),
     ("images", "images", "{:.1f}"),
     ("servo iterations", "servo_iterations", "{:.1f}"),

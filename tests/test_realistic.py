@@ -1,0 +1,57 @@
+"""Whole calibrations in a realistic cell (scene format 2, every effect on): the calibration
+survives it, and the tool commanded through its frame lands about as well as through the true
+frame. Few runs: each costs seconds."""
+
+from importlib import resources
+from pathlib import Path
+
+from wocfd.calibration.engine import calibrate
+from wocfd.sim.plugins import SimCamera, SimRobot
+from wocfd.sim.realistic_bench import WRONG_MM, report
+from wocfd.sim.scene import load_scene
+from wocfd.sim.world import create_world
+
+REALISTIC = Path(resources.files("wocfd.sim")) / "scenes" / "realistic.yaml"
+
+
+def test_the_realistic_example_scene_calibrates_twice_with_the_mount_drifting_between():
+    scene = load_scene(REALISTIC)
+    world = create_world("realistic", scene)
+    robot, camera = SimRobot(world="realistic"), SimCamera(world="realistic")
+    robot.connect()
+    camera.open()
+    first = calibrate(robot, camera, scene.work_object_spec())
+    score = world.score(first.base_T_wobj, first.camera_calibration.view1_base_R_flange)
+    tool = score["tool_point_error"]
+    # the arm's own error: through the true frame the tool misses by tenths of a millimetre
+    assert 0.1 < tool["true_frame"]["points_max_mm"] < 0.5
+    # the calibrated frame does about as well (it measured the points in the arm's coordinates)
+    assert tool["excess_max_mm"] <= 0.05
+    assert score["truth_error"]["position_mm"] < 0.6
+    assert first.stats.robot_time_s < 20.0
+
+    world.next_run()
+    second = calibrate(robot, camera, scene.work_object_spec(),
+                       camera_calibration=first.camera_calibration)
+    again = world.score(second.base_T_wobj, second.camera_calibration.view1_base_R_flange)
+    assert again["tool_point_error"]["excess_max_mm"] <= 0.1
+    assert second.stats.moves < first.stats.moves
+
+
+def test_the_benchmark_table_counts_outcomes_and_names_causes():
+    ok = {"outcome": "calibrated", "position_mm": 0.2, "orientation_deg": 0.05,
+          "uncertainty_mm": 0.1, "within_bound": False, "tool_points_max_mm": 0.2,
+          "tool_points_true_max_mm": 0.25, "tool_excess_mm": -0.05, "tool_grid_mean_mm": 0.15,
+          "tool_grid_true_mean_mm": 0.2, "tool_grid_excess_mm": -0.05, "moves": 18,
+          "images": 19, "robot_time_s": 14.0, "compute_time_s": 0.2, "vision_ms_per_frame": 5.0}
+    rows = [dict(ok, seed=1, run="run 1"), dict(ok, seed=1, run="run 2"),
+            {"seed": 2, "run": "run 1", "outcome": "refused",
+             "reason": "POINTS: feature lost while looking for point origin: 3.2 px off"},
+            dict(ok, seed=2, run="run 2", outcome="wrong", tool_excess_mm=WRONG_MM + 1.0)]
+    table = report(rows)
+    assert "| calibrated | 1/2 (50 %) | 1/2 (50 %) |" in table
+    assert "| refused with a named cause | 1/2 (50 %) | 0/2 (0 %) |" in table
+    assert "| silent wrong answers | 0/2 (0 %) | 1/2 (50 %) |" in table
+    assert "run 1, refused, 1 x POINTS: feature lost while looking for point origin: N off (2)" \
+        in table
+    assert "run 2, wrong, 1 x tool-point excess N (2)" in table
