@@ -29,6 +29,10 @@ def test_calibrate_sim_json_prints_the_scene_readme_object():
     assert set(out["points_mm"]) == {"origin", "x_axis", "xy_plane"}
     assert out["truth_error"]["position_mm"] < 0.08
     assert out["truth_error"]["orientation_deg"] < 0.05
+    tool = out["tool_point_error"]        # an exact arm: through the true frame it is zero
+    assert tool["true_frame"]["points_max_mm"] < 1e-6
+    assert set(tool["calibrated"]["points_mm"]) == {"origin", "x_axis", "xy_plane"}
+    assert tool["calibrated"]["points_max_mm"] < 0.15 and tool["calibrated"]["unreachable"] == 0
     assert out["stats"]["robot_time_s"] < 20.0
     # progress on stderr: states and moves so far
     assert "CAMERA_ORIENTATION -> VIRTUAL_TCP  [moves 6," in proc.stderr
@@ -71,4 +75,5 @@ def test_bench_prints_the_table():
     assert proc.returncode == 0, proc.stderr
     assert "| calibrated | 1/1 (100 %) |" in proc.stdout
     assert "| position error (mm) |" in proc.stdout
+    assert "| tool-point error, designated points, max per run (mm) |" in proc.stdout
     assert "| vision time per frame (ms) |" in proc.stdout
