@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import re
+import time
 import traceback
 
 import numpy as np
@@ -39,6 +40,8 @@ def run_scene(seed: int, method: str = "improved") -> list[dict]:
     from .random_scenes import realistic_scene
     from .world import create_world, drop_world
 
+    from wocfd.calibration import engine
+
     scene = realistic_scene(seed)
     name = f"bench-realistic-{seed}-{method}"
     drop_world(name)
@@ -52,7 +55,10 @@ def run_scene(seed: int, method: str = "improved") -> list[dict]:
             if run != RUNS[0]:
                 world.next_run()
             row = {"seed": seed, "method": method, "run": run}
+            cpu = _VisionCpu(getattr(engine, "locate_feature", None))
             try:
+                if cpu.locate is not None:       # the engine's vision seam, timed in CPU time
+                    engine.locate_feature = cpu
                 result = calibrate(robot, camera, scene.work_object_spec(),
                                    CalibrationParams(method=method), camera_calibration=cached)
             except CalibrationError as err:
@@ -64,12 +70,33 @@ def run_scene(seed: int, method: str = "improved") -> list[dict]:
                            trace=traceback.format_exc(limit=3))
                 out.append(row)
                 continue
+            finally:
+                if cpu.locate is not None:
+                    engine.locate_feature = cpu.locate
             cached = cached or result.camera_calibration
             row.update(_score(world, result))
+            if cpu.calls:
+                row["vision_cpu_ms_per_frame"] = 1e3 * cpu.seconds / cpu.calls
             out.append(row)
     finally:
         drop_world(name)
     return out
+
+
+class _VisionCpu:
+    """Wraps the engine's vision seam and adds up its CPU time (this process, all threads): on
+    a shared machine the wall time per frame measures the machine's load as much as the work."""
+
+    def __init__(self, locate):
+        self.locate, self.seconds, self.calls = locate, 0.0, 0
+
+    def __call__(self, *args, **kwargs):
+        t0 = time.process_time()
+        try:
+            return self.locate(*args, **kwargs)
+        finally:
+            self.seconds += time.process_time() - t0
+            self.calls += 1
 
 
 def _score(world, result) -> dict:
@@ -117,7 +144,8 @@ ROWS = [
     ("images", "images"),
     ("robot time (s)", "robot_time_s"),
     ("compute time (s)", "compute_time_s"),
-    ("vision time per frame (ms)", "vision_ms_per_frame"),
+    ("vision time per frame, wall (ms)", "vision_ms_per_frame"),
+    ("vision time per frame, CPU (ms)", "vision_cpu_ms_per_frame"),
 ]
 
 
