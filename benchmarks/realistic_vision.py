@@ -77,8 +77,9 @@ def main() -> int:
             if len(a) else "-"
 
     e = np.asarray(err)
-    print(f"# {args.frames} realistic frames, seeds {args.seed}..{args.seed + (args.frames - 1) // 3}"
-          f", load {os.getloadavg()[0]:.1f}")
+    last = args.seed + (args.frames - 1) // 3
+    print(f"# {args.frames} realistic frames, seeds {args.seed}..{last}, "
+          f"load {os.getloadavg()[0]:.1f}")
     print("| ROI error px mean/p95/max | found | ROI ms wall median/p95 (CPU) | first image ms "
           "wall median/p95 (CPU) |")
     print("|-|-|-|-|")

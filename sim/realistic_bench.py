@@ -40,7 +40,7 @@ def run_scene(seed: int, method: str = "improved") -> list[dict]:
     from .random_scenes import realistic_scene
     from .world import create_world, drop_world
 
-    from wocfd.calibration import engine
+    from wocfd.calibration import run as seams
 
     scene = realistic_scene(seed)
     name = f"bench-realistic-{seed}-{method}"
@@ -55,28 +55,25 @@ def run_scene(seed: int, method: str = "improved") -> list[dict]:
             if run != RUNS[0]:
                 world.next_run()
             row = {"seed": seed, "method": method, "run": run}
-            cpu = _VisionCpu(getattr(engine, "locate_feature", None))
+            cpu = _VisionCpu(seams)
             try:
-                if cpu.locate is not None:       # the engine's vision seam, timed in CPU time
-                    engine.locate_feature = cpu
                 result = calibrate(robot, camera, scene.work_object_spec(),
                                    CalibrationParams(method=method), camera_calibration=cached)
             except CalibrationError as err:
                 row.update(outcome="refused", reason=str(err), code=err.code)
                 out.append(row)
                 continue
-            except Exception as err:   # a bug: counted, shown, never hidden
+            except Exception as err:  # noqa: BLE001 - a bug: counted, shown, never hidden
                 row.update(outcome="crash", reason=f"{type(err).__name__}: {err}",
                            trace=traceback.format_exc(limit=3))
                 out.append(row)
                 continue
             finally:
-                if cpu.locate is not None:
-                    engine.locate_feature = cpu.locate
+                cpu.restore()
             cached = cached or result.camera_calibration
             row.update(_score(world, result))
-            if cpu.calls:
-                row["vision_cpu_ms_per_frame"] = 1e3 * cpu.seconds / cpu.calls
+            if cpu.seconds:
+                row["vision_cpu_ms_per_frame"] = 1e3 * cpu.seconds / max(1, result.stats.images)
             out.append(row)
     finally:
         drop_world(name)
@@ -84,19 +81,31 @@ def run_scene(seed: int, method: str = "improved") -> list[dict]:
 
 
 class _VisionCpu:
-    """Wraps the engine's vision seam and adds up its CPU time (this process, all threads): on
-    a shared machine the wall time per frame measures the machine's load as much as the work."""
+    """Wraps the calibration's vision seams (``locate_feature``, ``detect_features`` of
+    ``wocfd.calibration.run``, where they exist) and adds up their CPU time (this process, all
+    threads): on a shared machine the wall time per frame measures the load as much as the
+    work. ``restore`` puts the seams back."""
 
-    def __init__(self, locate):
-        self.locate, self.seconds, self.calls = locate, 0.0, 0
+    SEAMS = ("locate_feature", "detect_features")
 
-    def __call__(self, *args, **kwargs):
-        t0 = time.process_time()
-        try:
-            return self.locate(*args, **kwargs)
-        finally:
-            self.seconds += time.process_time() - t0
-            self.calls += 1
+    def __init__(self, module):
+        self.module, self.seconds = module, 0.0
+        self.saved = {n: getattr(module, n) for n in self.SEAMS if hasattr(module, n)}
+        for name, seam in self.saved.items():
+            setattr(module, name, self._timed(seam))
+
+    def _timed(self, seam):
+        def timed(*args, **kwargs):
+            t0 = time.process_time()
+            try:
+                return seam(*args, **kwargs)
+            finally:
+                self.seconds += time.process_time() - t0
+        return timed
+
+    def restore(self) -> None:
+        for name, seam in self.saved.items():
+            setattr(self.module, name, seam)
 
 
 def _score(world, result) -> dict:

@@ -444,7 +444,7 @@ def clutter_layout(scene: Any) -> ClutterLayout:
                 grooves.append((a, b, float(rng.uniform(0.4, 1.5))))
                 break
     text = []
-    for i in range(c.text):
+    for _ in range(c.text):
         p = place()
         if p is not None:
             label = f"{''.join(rng.choice(list('ABCDEFHKLMNPRSTXZ'), 2))}-{rng.integers(10, 999)}"
