@@ -28,10 +28,18 @@ import numpy as np
 #: a result whose tool lands this much further from a point than through the true frame is wrong
 WRONG_MM = 0.25
 RUNS = ("run 1", "run 2")
+#: the issue's target: the tool lands within this of where it lands through the true frame
+TOOL_TARGET_MM = 0.05
 
 
-def run_scene(seed: int, method: str = "improved") -> list[dict]:
-    """Both runs of realistic scene ``seed``: one dict of numbers per run."""
+def run_scene(seed: int, method: str = "improved",
+              accept: tuple[float, float] | None = None) -> list[dict]:
+    """Both runs of realistic scene ``seed``: one dict of numbers per run.
+
+    :param accept: acceptance gates (max_uncertainty_mm, max_uncertainty_deg); None = defaults
+    """
+    import dataclasses
+
     from wocfd.calibration.engine import calibrate
     from wocfd.calibration.model import CalibrationParams
     from wocfd.errors import CalibrationError
@@ -43,6 +51,11 @@ def run_scene(seed: int, method: str = "improved") -> list[dict]:
     from wocfd.calibration import run as seams
 
     scene = realistic_scene(seed)
+    params = CalibrationParams(method=method)
+    if accept is not None:
+        params = dataclasses.replace(params, accept=dataclasses.replace(
+            params.accept, max_uncertainty_mm=accept[0],
+            max_uncertainty_rad=math.radians(accept[1])))
     name = f"bench-realistic-{seed}-{method}"
     drop_world(name)
     world = create_world(name, scene)
@@ -57,8 +70,8 @@ def run_scene(seed: int, method: str = "improved") -> list[dict]:
             row = {"seed": seed, "method": method, "run": run}
             cpu = _VisionCpu(seams)
             try:
-                result = calibrate(robot, camera, scene.work_object_spec(),
-                                   CalibrationParams(method=method), camera_calibration=cached)
+                result = calibrate(robot, camera, scene.work_object_spec(), params,
+                                   camera_calibration=cached)
             except CalibrationError as err:
                 row.update(outcome="refused", reason=str(err), code=err.code)
                 out.append(row)
@@ -172,6 +185,12 @@ def report(runs: list[dict]) -> str:
     for label, outcome in (("calibrated", "calibrated"), ("refused with a named cause", "refused"),
                            ("silent wrong answers", "wrong"), ("crashes", "crash")):
         lines.append(f"| {label} | " + " | ".join(share(by[r], outcome) for r in RUNS) + " |")
+    def near(rows):
+        scored = [x["tool_excess_mm"] for x in rows if x.get("tool_excess_mm") is not None]
+        return f"{sum(1 for e in scored if e <= TOOL_TARGET_MM)}/{len(scored)}"
+
+    lines.append(f"| tool-point error within {TOOL_TARGET_MM} mm of the true frame's at every "
+                 "designated point | " + " | ".join(near(by[r]) for r in RUNS) + " |")
     lines.append("| frame error within its stated 95 % bound | " + " | ".join(
         f"{sum(1 for x in by[r] if x.get('within_bound'))}/"
         f"{sum(1 for x in by[r] if 'within_bound' in x)}" for r in RUNS) + " |")

@@ -33,6 +33,9 @@ def register(subparsers) -> None:
                    help="clean: the random scenes as they are (default); realistic: the same "
                         "cells with a real cell's imperfections (docs/benchmarks.md), two runs "
                         "each, scored by the tool-point error")
+    p.add_argument("--accept", nargs=2, type=float, metavar=("MM", "DEG"),
+                   help="with --world realistic: the acceptance gates max_uncertainty_mm and "
+                        "max_uncertainty_deg (default: the calibration's defaults)")
     p.set_defaults(func=run)
 
 
@@ -171,20 +174,24 @@ def run_realistic(args: argparse.Namespace) -> int:
     """``--world realistic``: the improved procedure in realistic scenes (sim.realistic_bench)."""
     from ..sim import realistic_bench
     seeds = [args.seed + i for i in range(args.scenes)]
+    accept = tuple(args.accept) if args.accept else None
     t0 = time.perf_counter()
     if args.jobs > 1:
         with ProcessPoolExecutor(args.jobs) as pool:
-            runs = [r for rows in pool.map(realistic_bench.run_scene, seeds) for r in rows]
+            runs = [r for rows in pool.map(realistic_bench.run_scene, seeds,
+                                           ["improved"] * len(seeds), [accept] * len(seeds))
+                    for r in rows]
     else:
         runs = []
         for k, seed in enumerate(seeds, 1):
-            rows = realistic_bench.run_scene(seed)
+            rows = realistic_bench.run_scene(seed, "improved", accept)
             runs += rows
             print(f"wocfd bench: {k}/{len(seeds)} realistic scene {seed}: "
                   + ", ".join(f"{r['run']} {r['outcome']}" for r in rows),
                   file=sys.stderr, flush=True)
     wall = time.perf_counter() - t0
-    print(f"wocfd bench --world realistic --scenes {args.scenes} --seed {args.seed}"
+    gates = f" --accept {accept[0]:g} {accept[1]:g}" if accept else ""
+    print(f"wocfd bench --world realistic --scenes {args.scenes} --seed {args.seed}{gates}"
           f" ({wall:.0f} s wall)\n")
     print(realistic_bench.report(runs))
     if args.json:
