@@ -147,11 +147,11 @@ def _score(world, result) -> dict:
     }
 
 
-def _stats(values) -> str:
+def _stats(values, fmt: str = "{:.4f}") -> str:
     a = np.asarray([v for v in values if v is not None], dtype=float)
     if a.size == 0:
         return "-"
-    return f"{a.mean():.4f} / {np.percentile(a, 95):.4f} / {a.max():.4f}"
+    return " / ".join(fmt.format(v) for v in (a.mean(), np.percentile(a, 95), a.max()))
 
 
 ROWS = [
@@ -162,12 +162,12 @@ ROWS = [
     ("... calibrated minus true frame, worst point (mm)", "tool_excess_mm"),
     ("tool-point error over the 5x5 grid, mean per run (mm)", "tool_grid_mean_mm"),
     ("... the same through the true frame (mm)", "tool_grid_true_mean_mm"),
-    ("moves", "moves"),
-    ("images", "images"),
-    ("robot time (s)", "robot_time_s"),
-    ("compute time (s)", "compute_time_s"),
-    ("vision time per frame, wall (ms)", "vision_ms_per_frame"),
-    ("vision time per frame, CPU (ms)", "vision_cpu_ms_per_frame"),
+    ("moves", "moves", "{:.1f}"),
+    ("images", "images", "{:.1f}"),
+    ("robot time (s)", "robot_time_s", "{:.1f}"),
+    ("compute time (s)", "compute_time_s", "{:.2f}"),
+    ("vision time per frame, wall (ms)", "vision_ms_per_frame", "{:.1f}"),
+    ("vision time per frame, CPU (ms)", "vision_cpu_ms_per_frame", "{:.1f}"),
 ]
 
 
@@ -194,9 +194,9 @@ def report(runs: list[dict]) -> str:
     lines.append("| frame error within its stated 95 % bound | " + " | ".join(
         f"{sum(1 for x in by[r] if x.get('within_bound'))}/"
         f"{sum(1 for x in by[r] if 'within_bound' in x)}" for r in RUNS) + " |")
-    for label, key in ROWS:
-        cells = [_stats(x.get(key) for x in by[r] if x["outcome"] in ("calibrated", "wrong"))
-                 for r in RUNS]
+    for label, key, *fmt in ROWS:
+        cells = [_stats((x.get(key) for x in by[r] if x["outcome"] in ("calibrated", "wrong")),
+                        *fmt) for r in RUNS]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     others = [x for x in runs if x["outcome"] in ("refused", "crash", "wrong")]
     if others:
