@@ -320,6 +320,8 @@ class Itri7a6Robot(Robot):
     :param dialect: overrides of the command table (:class:`RasDialect` keys)
     """
 
+    sim_cell_kind = "itri7a6"   # the `wocfd sim-cell` kind that emulates this controller
+
     def __init__(self, *, url: str, client_ip: str = "auto", baudrate: int = 115200,
                  timeout_s: float = 1.0, poll_interval_s: float = 0.02,
                  line_speed_mm_s: float = 50.0, ptp_speed_percent: float = 5.0,

@@ -356,6 +356,8 @@ class ModbusRobot(Robot):
     The remaining options are the :class:`ModbusMap` fields (encoding, word order, addresses).
     """
 
+    sim_cell_kind = "modbus"   # the `wocfd sim-cell` kind that emulates this controller
+
     def __init__(self, *, host: str, port: int = 502, device_id: int = 1,
                  timeout_s: float = 0.5, poll_interval_s: float = 0.01,
                  ack_timeout_s: float = 1.0, heartbeat_timeout_s: float = 1.0,

@@ -18,6 +18,7 @@ no backlog builds up in FFmpeg or the socket.
 from __future__ import annotations
 
 import logging
+import time
 from urllib.parse import urlsplit, urlunsplit
 
 import cv2
@@ -75,11 +76,15 @@ class StreamCamera(CaptureCamera):
     def _open_capture(self) -> cv2.VideoCapture:
         params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, int(self.open_timeout_s * 1000),
                   cv2.CAP_PROP_READ_TIMEOUT_MSEC, int(self.read_timeout_s * 1000)]
+        t0 = time.monotonic()
         cap = cv2.VideoCapture(self.url, cv2.CAP_FFMPEG, params)
         if not cap.isOpened():
             cap.release()
+            waited = time.monotonic() - t0
+            when = (f"within {self.open_timeout_s:g} s" if waited >= 0.9 * self.open_timeout_s
+                    else f"(gave up after {waited:.1f} s)")
             raise DriverInitializationError(
-                f"could not open {self.describe()} within {self.open_timeout_s:g} s "
+                f"could not open {self.describe()} {when} "
                 "(refused, unreachable, or not a video stream FFmpeg reads)")
         return cap
 

@@ -213,6 +213,8 @@ class UrRobot(Robot):
         calibration can choose another view instead of the robot halting its program
     """
 
+    sim_cell_kind = "ur"   # the `wocfd sim-cell` kind that emulates this controller
+
     def __init__(self, *, host: str,
                  mode: Literal["remote_control", "external_control"] = "remote_control",
                  handback_program: str = "", ur_cap_port: int = 50002,

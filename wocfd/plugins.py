@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import enum
 import inspect
+import ipaddress
 import logging
 import math
+import urllib.parse
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from importlib import metadata
@@ -22,8 +24,9 @@ import numpy as np
 
 from . import geometry
 from .clock import SYSTEM_CLOCK, Clock
-from .errors import (CameraError, ConfigError, DriverNotFoundError, DriverOperationError,
-                     DriverUnavailableError, RobotFaultError, StaleStateError, WocfdError)
+from .errors import (CameraError, ConfigError, ConnectionLostError, DriverNotFoundError,
+                     DriverOperationError, DriverUnavailableError, RobotFaultError,
+                     StaleStateError, WocfdError)
 from .safety import MotionGate, MotionSpeed, SafetyLimits
 from .typed import typed_arguments
 
@@ -87,7 +90,13 @@ class Robot(ABC):
     def connect(self) -> None:
         """Open the connection; does nothing when already connected."""
         if not self._connected:
-            self._connect()
+            try:
+                self._connect()
+            except ConnectionLostError as err:
+                hint = _sim_cell_hint(self, str(err))
+                if hint:
+                    raise type(err)(f"{err}{hint}") from err
+                raise
             self._connected = True
 
     def close(self) -> None:
@@ -261,6 +270,22 @@ class Camera(ABC):
     @abstractmethod
     def _grab(self, not_before: float, timeout_s: float) -> Frame:
         """Return a grey uint8 frame exposed at or after ``not_before`` within ``timeout_s``."""
+
+
+def _sim_cell_hint(robot: "Robot", message: str) -> str:
+    """For a refused connection to a controller on loopback (127.0.0.N): that is where
+    ``wocfd sim-cell`` serves its emulators, so say how to start one."""
+    host = getattr(robot, "host", None) or urllib.parse.urlsplit(
+        str(getattr(robot, "url", ""))).hostname
+    try:
+        loopback = host is not None and ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        loopback = False
+    if not loopback or "sim-cell" in message:
+        return ""
+    kind = getattr(robot, "sim_cell_kind", "KIND")
+    return (f"; on loopback this is usually a simulated cell: is `wocfd sim-cell {kind} "
+            f"--host {host}` running?")
 
 
 # --- discovery -------------------------------------------------------------------------------

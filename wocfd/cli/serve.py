@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import dataclasses
+import errno
 import logging
 import shutil
 import signal
@@ -133,7 +134,12 @@ def run_serve(args: argparse.Namespace) -> int:
         log.error("%s", err)
         return 1
     except OSError as err:  # e.g. the port is taken
-        log.error("cannot start: %s", err)
+        if err.errno == errno.EADDRINUSE:
+            log.error("cannot start: %s: another program (another wocfd?) listens on that "
+                      "port; stop it, or choose a free one with --port N (or server.port in "
+                      "the config)", err)
+        else:
+            log.error("cannot start: %s", err)
         return 1
     finally:
         if temp_dir is not None:
