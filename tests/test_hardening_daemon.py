@@ -174,3 +174,32 @@ def test_a_frozen_camera_stream_is_notready_camera_and_recovers(tmp_path):
     finally:
         stream.close()
         assert daemon.stop(timeout=20) == 0
+
+
+# --- item 1: a UR that was lost is reconnected by itself -------------------------------------
+
+UR_HOST = "127.0.0.47"
+
+
+def test_a_lost_stopped_or_restarted_ur_is_reconnected_by_itself(tmp_path):
+    from test_daemon import sim_config
+    from wocfd.sim.ur.control import UrEmulatorProcess
+    emulator = UrEmulatorProcess(UR_HOST)
+    path, _ = sim_config(tmp_path, robot={"driver": "ur_rtde", "host": UR_HOST})
+    daemon = DaemonProcess(tmp_path, "--config", str(path)).start()
+    try:
+        ready = lambda r: r == "OK,STATUS,IDLE"  # noqa: E731
+        daemon.wait_status(ready, timeout=60)
+        for fault in ("controller_lost", "emergency_stop"):
+            emulator.control.fault(fault, True)
+            daemon.wait_status(lambda r: r == "OK,STATUS,NOTREADY,robot", timeout=20)
+            emulator.control.reset()
+            daemon.wait_status(ready, timeout=45)
+        emulator.proc.kill()  # killed and started again on the same address
+        emulator.close()
+        daemon.wait_status(lambda r: r == "OK,STATUS,NOTREADY,robot", timeout=20)
+        emulator = UrEmulatorProcess(UR_HOST)
+        daemon.wait_status(ready, timeout=45)
+    finally:
+        emulator.close()
+        assert daemon.stop(timeout=30) == 0

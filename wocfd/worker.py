@@ -32,6 +32,7 @@ from . import __version__, geometry
 from .config import Config
 from .errors import CalibrationAborted, CommandError, ErrorCode, StoreError, WocfdError
 from .logs import setup_logging
+from .plugins import RobotFault
 from .store import Store, camera_identity
 
 log = logging.getLogger("wocfd.worker")
@@ -41,6 +42,9 @@ RETRY_FIRST_S = 1.0
 RETRY_MAX_S = 30.0
 #: how often connected devices are checked when idle
 HEALTH_PERIOD_S = 2.0
+#: robot faults that only a new connection can clear (protective and emergency stops clear
+#: on the open connection once the operator has released them)
+RECONNECT_FAULTS = (RobotFault.CONNECTION_LOST, RobotFault.PROGRAM_STOPPED)
 
 
 def short(err: BaseException) -> str:
@@ -154,6 +158,7 @@ class DeviceWorker:
         self.stopping = threading.Event()
         self._send_lock = threading.Lock()
         self._reported = None
+        self._reconnect_reason = ""
         self._draw = _drawer()
 
     # messages --------------------------------------------------------------------------------
@@ -263,6 +268,17 @@ class DeviceWorker:
             return
         fault = getattr(state, "fault", None)
         text = f"fault: {fault.value}" if fault is not None else ""
+        if fault in RECONNECT_FAULTS:
+            # Nothing will clear these on the open connection: a lost link, a control program
+            # that ended (after an e-stop, a controller restart). Reconnect with back-off; a
+            # connect succeeds once the controller is back and the operator has done their part.
+            self.robot_error = f"{text} ({state.detail})" if state.detail else text
+            if self.robot_error != self._reconnect_reason:  # once, not every 2 s it persists
+                log.error("robot %s: reconnecting", self.robot_error)
+            self._reconnect_reason = self.robot_error
+            close_quietly(robot)
+            return
+        self._reconnect_reason = ""
         if text != self.robot_error:
             (log.warning if text else log.info)("robot %s", text or "fault cleared")
             self.robot_error = text
