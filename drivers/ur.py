@@ -21,9 +21,13 @@ from __future__ import annotations
 import logging
 import math
 import threading
-from typing import Any, Callable, Literal
+from collections.abc import Callable
+from typing import Any, Literal
 
+import dashboard_client  # ur-rtde: imported on plugin load, so a missing one names its extra
 import numpy as np
+import rtde_control
+import rtde_receive
 
 from wocfd import geometry
 from wocfd.clock import Clock
@@ -31,6 +35,7 @@ from wocfd.errors import (ConnectionLostError, DriverInitializationError, Driver
                           DriverTimeoutError, RobotFaultError, UnreachableError)
 from wocfd.plugins import Robot, RobotFault, RobotState
 from wocfd.safety import MotionSpeed, SafetyLimits
+from wocfd.typed import require_positive
 
 log = logging.getLogger(__name__)
 
@@ -168,7 +173,7 @@ class _BoundedCaller:
         def run():
             try:
                 box["value"] = fn(*args)
-            except BaseException as err:  # handed to the waiting caller
+            except BaseException as err:  # noqa: BLE001 (handed to the waiting caller)
                 box["error"] = err
             finally:
                 done.set()
@@ -232,15 +237,11 @@ class UrRobot(Robot):
         if handback_program and mode != "remote_control":
             raise ValueError("handback_program works in remote_control mode only (in "
                              "external_control the UR program continues by itself)")
-        for name, value in (("acceleration_mm_s2", acceleration_mm_s2),
-                            ("deceleration_mm_s2", deceleration_mm_s2),
-                            ("movel_rad_per_m", movel_rad_per_m), ("lost_after_s", lost_after_s),
-                            ("command_timeout_s", command_timeout_s),
-                            ("poll_interval_s", poll_interval_s),
-                            ("steady_speed_mm_s", steady_speed_mm_s),
-                            ("external_control_wait_s", external_control_wait_s)):
-            if not value > 0.0:
-                raise ValueError(f"{name} must be positive")
+        require_positive(acceleration_mm_s2=acceleration_mm_s2,
+                         deceleration_mm_s2=deceleration_mm_s2, movel_rad_per_m=movel_rad_per_m,
+                         lost_after_s=lost_after_s, command_timeout_s=command_timeout_s,
+                         poll_interval_s=poll_interval_s, steady_speed_mm_s=steady_speed_mm_s,
+                         external_control_wait_s=external_control_wait_s)
         if move_timeout_margin_s < 0.0 or rtde_frequency_hz < 0.0:
             raise ValueError("move_timeout_margin_s and rtde_frequency_hz must not be negative")
         if not 0 < ur_cap_port < 65536:
@@ -270,9 +271,6 @@ class UrRobot(Robot):
 
     # lifecycle
     def _connect(self) -> None:
-        import rtde_control
-        import rtde_receive
-
         freq = self.rtde_frequency_hz or -1.0
         self._clock_map = ControllerClock()
         try:
@@ -329,8 +327,6 @@ class UrRobot(Robot):
 
     def _dashboard(self, action: Callable[[Any], Any]) -> Any:
         """Run ``action(dashboard_client)`` on a fresh dashboard connection."""
-        import dashboard_client
-
         dash = dashboard_client.DashboardClient(self.host)
         dash.connect()
         try:
@@ -397,7 +393,7 @@ class UrRobot(Robot):
         try:
             if self._live():
                 self._release()
-        except Exception as err:  # letting go must not keep the connection open
+        except Exception as err:  # noqa: BLE001 (letting go must not keep the connection open)
             log.warning("UR %s: handing the robot back failed: %s", self.host, err)
         finally:
             self._disconnect_interfaces()
@@ -424,7 +420,7 @@ class UrRobot(Robot):
             try:
                 # its own thread: a wedged earlier call must not stop the disconnect
                 _BoundedCaller(f"UR {self.host}").call(2.0, iface.disconnect)
-            except Exception as err:  # nothing more to do with a dead interface
+            except Exception as err:  # noqa: BLE001 (nothing more to do with a dead interface)
                 log.warning("UR %s: disconnect: %s", self.host, err)
         self._caller = _BoundedCaller(f"UR {self.host}")
 

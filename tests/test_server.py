@@ -5,7 +5,7 @@ import asyncio
 import math
 import re
 import socket
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -147,6 +147,11 @@ def test_the_urscript_model_fails_like_the_manual_says():
 @dataclass
 class Stored:
     base_T_wobj: np.ndarray
+    work_object: int = 1
+    time_utc: str = "2026-12-20T13:20:00.123+00:00"
+    details: dict = field(default_factory=lambda: {
+        "uncertainty_mm": 0.0784, "uncertainty_deg": 0.05123, "residual_mm": 0.0,
+        "points_mm": {"origin": [0, 0, 0], "x_axis": [1, 0, 0], "xy_plane": [0, 1, 0]}})
 
 
 class ScriptedBackend:
@@ -196,7 +201,7 @@ def ask(backend, line):
 
 @pytest.mark.parametrize("line, reply", [
     (b"PING", "OK,PING,wocfd,0.1.0,proto=1"),
-    (b"HELP", "OK,HELP,PING STATUS CAL CALW RESULT POSE VERIFY ABORT HELP"),
+    (b"HELP", "OK,HELP,PING STATUS CAL CALW RESULT POSE FRAME QUALITY VERIFY ABORT HELP"),
     (b"STATUS", "OK,STATUS,IDLE"),
     (b"ABORT", "OK,ABORT"),
     (b"RESULT,1", "OK,RESULT,1,412.000,-125.000,30.000,180.0000,0.0000,90.0000"),
@@ -205,7 +210,19 @@ def ask(backend, line):
     (b"RESULT,x", "ER,RESULT,03,work object must be a number"),
     (b"RESULT", "ER,RESULT,02,takes 1 argument"),
     (b"PING,1", "ER,PING,02,takes 0 arguments"),
+    (b"FRAME,1,UR", "OK,FRAME,1,0.412000,-0.125000,0.030000,2.221441,2.221441,0.000000"),
+    (b"FRAME,1,abb", "OK,FRAME,1,412.000,-125.000,30.000,0.00000,0.70711,0.70711,0.00000"),
+    (b"FRAME,1,KUKA", "OK,FRAME,1,412.000,-125.000,30.000,90.0000,0.0000,180.0000"),
+    (b"FRAME,1,FANUC", "OK,FRAME,1,412.000,-125.000,30.000,180.0000,0.0000,90.0000"),
+    (b"FRAME,1,RPY", "OK,FRAME,1,412.000,-125.000,30.000,180.0000,0.0000,90.0000"),
+    (b"FRAME,1,YASKAWA",
+     "ER,FRAME,03,unknown convention 'YASKAWA'; one of UR; ABB; KUKA; FANUC; RPY"),
+    (b"FRAME,2,ABB", "ER,FRAME,06,no result for work object 2"),
+    (b"FRAME,1", "ER,FRAME,02,takes 2 arguments"),
     (b"POSE,2", "(6,0,0,0,0,0,0)"),
+    (b"QUALITY,1", "OK,QUALITY,1,0.078,0.0512,0.000,3,2026-12-20T13:20:00.123+00:00"),
+    (b"QUALITY,2", "ER,QUALITY,06,no result for work object 2"),
+    (b"QUALITY", "ER,QUALITY,02,takes 1 argument"),
     (b"POSE,9", "(3,0,0,0,0,0,0)"),
     (b"POSE", "(2,0,0,0,0,0,0)"),
     (b"FROB,1", "ER,FROB,01,unknown command; HELP lists them"),
@@ -244,7 +261,8 @@ def test_rejected_input_gets_code_11():
 @pytest.mark.parametrize("status, reply", [
     (Status("BUSY", "CAL", 1, 45, "POINTS"), "OK,STATUS,BUSY,CAL,1,45,POINTS"),
     (Status("DONE", "CAL", 1), "OK,STATUS,DONE,CAL,1"),
-    (Status("ERROR", "VERIFY", 2, code=ErrorCode.CALIBRATION_FAILED), "OK,STATUS,ERROR,VERIFY,2,07"),
+    (Status("ERROR", "VERIFY", 2, code=ErrorCode.CALIBRATION_FAILED),
+     "OK,STATUS,ERROR,VERIFY,2,07"),
     (Status("NOTREADY", missing=("robot", "camera")), "OK,STATUS,NOTREADY,robot+camera"),
 ])
 def test_status_replies(status, reply):

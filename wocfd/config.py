@@ -9,10 +9,8 @@ The field-by-field reference is ``docs/config.md``; a commented example is
 from __future__ import annotations
 
 import dataclasses
-import inspect
 import ipaddress
 import math
-import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,15 +23,17 @@ from . import geometry
 from .calibration.model import FRAME_ROLES, CalibrationParams, DesignatedPoint, WorkObjectSpec
 from .clock import Clock
 from .errors import ConfigError, StoreError, WocfdError
+from .faces import OpcUaConfig, PlcConfig
 from .plugins import (CAMERA_GROUP, INJECTED_ARGUMENTS, ROBOT_GROUP, Camera, Robot,
                       create_plugin, load_plugin)
 from .safety import SafetyLimits
 from .store import read_regular
-from .typed import coerce, dataclass_from_mapping
+from .typed import argument_errors, coerce, dataclass_from_mapping, require_positive
 
 DEFAULT_PATH = "/etc/wocfd/wocfd.yaml"
 DEFAULT_STATE_DIR = "/var/lib/wocfd"
 DEFAULT_PORT = 5020
+DEFAULT_WEB_PORT = 8020
 
 #: reply terminators a listener can be configured with
 TERMINATORS = {"CRLF": b"\r\n", "CR": b"\r", "LF": b"\n"}
@@ -80,6 +80,40 @@ class ServerConfig:
 
 
 @dataclass(frozen=True)
+class WebConfig:
+    """The web page, HTTP API and metrics (docs/http.md). The actions (CAL, VERIFY, ABORT) need
+    ``token``; without one the page is read-only. ``enabled: false`` serves nothing."""
+
+    enabled: bool = True
+    bind: str = "127.0.0.1"
+    port: int = DEFAULT_WEB_PORT
+    token: str = ""
+    actions: bool = True
+
+    def __post_init__(self):
+        if not 0 <= self.port <= 65535:
+            raise ValueError(f"port must be 0..65535, got {self.port}")
+        try:
+            ipaddress.ip_address(self.bind)
+        except ValueError:
+            raise ValueError(f"bind must be an IP address, got {self.bind!r}") from None
+        if self.token and (len(self.token) < 12 or not self.token.isprintable()
+                           or " " in self.token):
+            raise ValueError("token must be at least 12 printable characters without spaces")
+
+    @property
+    def loopback(self) -> bool:
+        return ipaddress.ip_address(self.bind).is_loopback
+
+    def problem(self) -> str:
+        """Why this combination may not run (empty when it may)."""
+        if self.enabled and self.actions and not self.token and not self.loopback:
+            return (f"required when web.bind ({self.bind}) is not a loopback address and "
+                    "web.actions is true: set a token, or web.actions: false for a read-only page")
+        return ""
+
+
+@dataclass(frozen=True)
 class VerifyConfig:
     """Tolerances VERIFY checks the re-measured frame against (file keys ``*_deg``)."""
 
@@ -88,9 +122,8 @@ class VerifyConfig:
     timeout_s: float = 300.0
 
     def __post_init__(self):
-        for name in ("position_tolerance_mm", "angle_tolerance_rad", "timeout_s"):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"{name} must be positive")
+        require_positive(position_tolerance_mm=self.position_tolerance_mm,
+                         angle_tolerance_rad=self.angle_tolerance_rad, timeout_s=self.timeout_s)
 
 
 @dataclass(frozen=True)
@@ -123,8 +156,12 @@ class Config:
     server: ServerConfig = field(default_factory=ServerConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     audit: AuditConfig = field(default_factory=AuditConfig)
+    web: WebConfig = field(default_factory=WebConfig)
     state_dir: Path = Path(DEFAULT_STATE_DIR)
     log_level: str = "info"
+    #: the faces beside the command port (wocfd.faces); None = off
+    plc: PlcConfig | None = None
+    opcua: OpcUaConfig | None = None
 
     def build_robot(self, clock: Clock | None = None) -> Robot:
         """The configured robot plugin (not connected), with the safety limits injected.
@@ -142,7 +179,7 @@ class Config:
         return create_plugin(CAMERA_GROUP, dict(self.camera), file=self.source, key="camera",
                              clock=clock)
 
-    def work_object(self, id: int) -> WorkObjectSpec:
+    def work_object(self, id: int) -> WorkObjectSpec:  # noqa: A002 (the config key is id)
         """:raises ConfigError: no work object with that id is configured"""
         try:
             return self.work_objects[int(id)]
@@ -151,14 +188,14 @@ class Config:
             raise ConfigError(self.source, "work_objects",
                               f"no work object with id {id!r} (configured: {known})") from None
 
-    def replace(self, **changes: Any) -> "Config":
+    def replace(self, **changes: Any) -> Config:
         return dataclasses.replace(self, **changes)
 
 
 # --- loading ---------------------------------------------------------------------------------
 
 _TOP_KEYS = ("robot", "camera", "work_objects", "calibration", "safety", "server", "verify",
-             "audit", "state_dir", "log_level")
+             "audit", "web", "state_dir", "log_level", "plc", "opcua")
 
 
 def load_config(path: str | Path) -> Config:
@@ -312,8 +349,14 @@ def _parse(mapping: Any, source: str, errors: list[ConfigError]) -> Config | Non
     work_objects = _work_objects(mapping.get("work_objects"), source, errors)
     sections = {}
     for key, cls in (("calibration", CalibrationParams), ("safety", SafetyLimits),
-                     ("server", ServerConfig), ("verify", VerifyConfig), ("audit", AuditConfig)):
+                     ("server", ServerConfig), ("verify", VerifyConfig), ("audit", AuditConfig),
+                     ("web", WebConfig)):
         sections[key] = _dataclass(cls, mapping.get(key), source, key, errors)
+    if sections["web"] is not None and sections["web"].problem():
+        errors.append(ConfigError(source, "web.token", sections["web"].problem()))
+    for key, cls in (("plc", PlcConfig), ("opcua", OpcUaConfig)):  # off unless present
+        if mapping.get(key) is not None:
+            sections[key] = _dataclass(cls, mapping[key], source, key, errors)
     state_dir = _checked(mapping.get("state_dir", DEFAULT_STATE_DIR), str, source, "state_dir",
                          errors)
     if isinstance(state_dir, str) and "\0" in state_dir:
@@ -389,32 +432,9 @@ def plugin_option_errors(group: str, block: Mapping[str, Any], *, file: str,
         cls = load_plugin(group, name)
     except WocfdError as err:
         return [ConfigError(file, f"{key}.driver", str(err))]
-    init = cls.__init__
-    params = {n: p for n, p in inspect.signature(init).parameters.items()
-              if n != "self" and p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)
-              and n not in INJECTED_ARGUMENTS}
-    try:
-        hints = typing.get_type_hints(init)
-    except Exception:  # unresolvable annotations in third-party code: check names only
-        hints = {}
-    found = []
-    for option, value in block.items():
-        if option == "driver":
-            continue
-        if option not in params:
-            accepted = ", ".join(sorted(params)) or "none"
-            found.append(ConfigError(file, f"{key}.{option}",
-                                     f"unknown option of {name!r} (accepted: {accepted})"))
-            continue
-        try:
-            coerce(value, hints.get(option, Any), file=file, key=f"{key}.{option}")
-        except ConfigError as err:
-            found.append(err)
-    for option, p in params.items():
-        if p.default is inspect.Parameter.empty and option not in block:
-            found.append(ConfigError(file, f"{key}.{option}",
-                                     f"required option of {name!r} is missing"))
-    return found
+    options = {k: v for k, v in block.items() if k != "driver"}
+    return argument_errors(cls, options, file=file, key=key, reserved=INJECTED_ARGUMENTS,
+                           owner=name)[1]
 
 
 # --- work objects ----------------------------------------------------------------------------

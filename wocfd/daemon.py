@@ -26,6 +26,7 @@ from . import __version__
 from .children import module_command
 from .config import Config, read_config
 from .errors import CommandError, ConfigError, ErrorCode, StoreError
+from .faces import Face, start_faces, stop_faces
 from .server import CommandProcessor, CommandServer, JobView, Status
 from .store import Store, StoredResult, camera_identity
 
@@ -208,7 +209,11 @@ class Daemon:
         self._stop_reason = ""
         self._status_text = ""
         self.server: CommandServer | None = None
+        self.faces: list[Face] = []
         self.exit_code = 0
+        #: called with (kind, body) for every worker message and ("job_finished", job)
+        self.listeners: list = []
+        self.web = None  # wocfd.web.WebFace, when config.web.enabled
 
     @property
     def log_level(self) -> str:
@@ -243,7 +248,12 @@ class Daemon:
     def current_result(self, wobj: int) -> StoredResult | None:
         return self.store.current(wobj)
 
-    def start_job(self, verb: str, wobj: int, *, full: bool) -> Job:
+    @property
+    def last_job(self) -> Job | None:
+        """The last finished run (for the faces: its code, VERIFY's drift and verdict)."""
+        return self._last
+
+    def start_job(self, verb: str, wobj: int, *, full: bool, origin: str = "command port") -> Job:
         if self._stopping:
             raise CommandError(ErrorCode.NOT_READY, "shutting down")
         if self._job is not None:
@@ -269,12 +279,12 @@ class Daemon:
         sent = self.worker.send("job", {
             "run_id": job.run_id, "verb": verb, "wobj": wobj, "full": full, "config": config,
             "stored_base_T_wobj": None if stored is None else stored.base_T_wobj,
-            "stored_run_id": "" if stored is None else stored.run_id})
+            "stored_run_id": "" if stored is None else stored.run_id, "origin": origin})
         if not sent:
             raise CommandError(ErrorCode.NOT_READY, "device worker not running")
         self._job = job
-        log.info("%s work object %d started (run %s%s)", verb, wobj, job.run_id,
-                 ", full recalibration" if full else "")
+        log.info("%s work object %d started from the %s (run %s%s)", verb, wobj, origin,
+                 job.run_id, ", full recalibration" if full else "")
         self._update_status()
         return job
 
@@ -290,8 +300,21 @@ class Daemon:
                 self.worker.send("abort", {"run_id": job.run_id, "reason": reason})
         return True
 
+    def request_frame(self) -> bool:
+        """Ask the device worker for one live-view frame (it rate-limits and never moves the
+        robot); it arrives as a ``frame`` message to the listeners."""
+        return self.worker is not None and self.worker.send("preview", None)
+
+    def _tell(self, kind: str, body) -> None:
+        for listener in list(self.listeners):
+            try:
+                listener(kind, body)
+            except Exception:  # a listener's bug must not cut the daemon off from its worker
+                log.exception("listener of %r", kind)
+
     # messages from the worker ----------------------------------------------------------------
     def _on_worker_message(self, kind: str, body: dict) -> None:
+        self._tell(kind, body)
         if kind == "devices":
             self.robot_error = body["robot_error"]
             self.camera_error = body["camera_error"]
@@ -314,6 +337,7 @@ class Daemon:
         self._job = None
         self._last = job
         job.done.set()
+        self._tell("job_finished", job)
         if job.code is None:
             log.info("%s work object %d finished", job.verb, job.wobj)
         else:
@@ -481,7 +505,8 @@ class Daemon:
         if self.config_path is None:
             log.warning("SIGHUP: no config file to reload (sim mode)")
             return False
-        sd_notify(f"RELOADING=1\nMONOTONIC_USEC={time.clock_gettime_ns(time.CLOCK_MONOTONIC) // 1000}")
+        now_us = time.clock_gettime_ns(time.CLOCK_MONOTONIC) // 1000
+        sd_notify(f"RELOADING=1\nMONOTONIC_USEC={now_us}")
         try:
             errors, loaded = await asyncio.to_thread(self._read_config, self.config_path)
             if errors:
@@ -497,9 +522,14 @@ class Daemon:
                 kept.append(f"server.bind/port ({old.server.bind}:{old.server.port})")
             if new.state_dir != old.state_dir:
                 kept.append(f"state_dir ({old.state_dir})")
+            if new.web != old.web:
+                kept.append("web (as started)")
+            kept += [f"{face} (as started)" for face in ("plc", "opcua")
+                     if getattr(new, face) != getattr(old, face)]
             new = new.replace(server=dataclasses.replace(new.server, bind=old.server.bind,
                                                          port=old.server.port),
-                              state_dir=old.state_dir)
+                              state_dir=old.state_dir, web=old.web, plc=old.plc,
+                              opcua=old.opcua)
             if kept:
                 log.warning("reload: %s changed; that takes a restart, keeping %s",
                             ", ".join(k.split(" ")[0] for k in kept), ", ".join(kept))
@@ -556,10 +586,20 @@ class Daemon:
             host, port = self.server.address
             log.info("wocfd %s listening on %s:%d (state in %s)", __version__, host, port,
                      self.config.state_dir)
+            if self.config.web.enabled:
+                from .web import WebFace
+                self.web = WebFace(self)
+                try:
+                    await self.web.start()
+                except OSError as err:  # the cell runs on without its page
+                    log.error("web page not started on %s:%d: %s; the command port runs on",
+                              self.config.web.bind, self.config.web.port, err)
+                    self.web = None
             tasks.append(asyncio.create_task(self._supervise(), name="worker"))
             tasks.append(asyncio.create_task(self._watch_disk(), name="disk"))
             if self.disk_error:
                 self._disk_checked.set()
+            self.faces = await start_faces(self)
             interval = watchdog_interval_s()
             if interval:
                 tasks.append(asyncio.create_task(self._watchdog(interval), name="watchdog"))
@@ -592,8 +632,11 @@ class Daemon:
                           job.verb, job.wobj, STOP_TIMEOUT_S)
                 self.exit_code = 1
         await asyncio.sleep(0.2)  # let waiting CALW clients write their replies
+        await stop_faces(self.faces)
         if self.server is not None:
             await self.server.close()
+        if self.web is not None:
+            await self.web.close()
         if self.worker is not None:
             await self.worker.stop()
         for task in tasks:

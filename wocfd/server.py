@@ -24,14 +24,15 @@ from typing import Protocol
 
 import numpy as np
 
-from . import PROTOCOL_VERSION, __version__, geometry
+from . import PROTOCOL_VERSION, __version__, conventions, geometry
 from .errors import CommandError, ErrorCode, StoreError
 
 log = logging.getLogger(__name__)
 
 MAX_LINE = 256
 TERMINATOR_BYTES = b"\r\n\0"
-VERBS = ("PING", "STATUS", "CAL", "CALW", "RESULT", "POSE", "VERIFY", "ABORT", "HELP")
+VERBS = ("PING", "STATUS", "CAL", "CALW", "RESULT", "POSE", "FRAME", "QUALITY", "VERIFY",
+         "ABORT", "HELP")
 
 _ALIASES = {"CALIBRATE": "CAL", "VERSION": "PING"}
 _FILLER = {"WORK", "OBJECT", "WOBJ"}
@@ -232,6 +233,11 @@ def safe_reply(reply: str, pose: bool = False) -> str:
     log.error("reply to %s does not fit in %d characters: %s...", verb, _REPLY_LIMIT,
               text[:100])
     return er(verb, ErrorCode.STORE_UNREADABLE, "stored value out of range; see log")
+
+
+def frame_reply(wobj: int, convention: conventions.Convention, base_T_wobj: np.ndarray) -> str:
+    """``OK,FRAME,<wobj>,<numbers>`` in ``convention`` (:mod:`wocfd.conventions`)."""
+    return ok("FRAME", wobj, *conventions.format_pose(convention, base_T_wobj))
 
 
 # --- what the processor needs from the daemon -----------------------------------------------
@@ -437,6 +443,43 @@ class CommandProcessor:
         if stored is None:
             raise CommandError(ErrorCode.NO_RESULT, f"no result for work object {wobj}")
         return pose_tuple(stored.base_T_wobj)
+
+    async def _do_quality(self, request: Request) -> str:
+        self._arity(request, 1, 1)
+        wobj = parse_wobj(request.args[0], self.backend.work_object_ids())
+        stored = self.backend.current_result(wobj)
+        if stored is None:
+            raise CommandError(ErrorCode.NO_RESULT, f"no result for work object {wobj}")
+        return ok("QUALITY", wobj, *quality_fields(stored))
+
+    async def _do_frame(self, request: Request) -> str:
+        self._arity(request, 2, 2)
+        wobj = parse_wobj(request.args[0], self.backend.work_object_ids())
+        try:
+            convention = conventions.parse_convention(request.args[1])
+        except ValueError as err:
+            raise CommandError(ErrorCode.INVALID_ARGUMENT, str(err)) from err
+        stored = self.backend.current_result(wobj)
+        if stored is None:
+            raise CommandError(ErrorCode.NO_RESULT, f"no result for work object {wobj}")
+        return frame_reply(wobj, convention, stored.base_T_wobj)
+
+
+def quality_fields(stored) -> list[str]:
+    """95 % bound mm (3 decimals) and deg (4), rms residual mm (3), number of points, time of
+    the run (UTC, ISO 8601), from a stored result's details.
+
+    :raises CommandError: 06 when the result recorded no uncertainty (the paper's method)"""
+    d = stored.details
+    try:
+        values = (float(d["uncertainty_mm"]), float(d["uncertainty_deg"]), float(d["residual_mm"]))
+        points = len(d["points_mm"])
+    except (KeyError, TypeError, ValueError):
+        values, points = (math.nan,), 0
+    if not all(math.isfinite(v) for v in values):
+        raise CommandError(ErrorCode.NO_RESULT, f"no uncertainty recorded for work object {stored.work_object}")
+    return [fixed(values[0], 3), fixed(values[1], 4), fixed(values[2], 3), str(points),
+            stored.time_utc]
 
 
 # --- the listener ----------------------------------------------------------------------------

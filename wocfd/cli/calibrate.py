@@ -7,6 +7,7 @@ the scene-file README on stdout. A failure exits non-zero with one line naming t
 from __future__ import annotations
 
 import argparse
+import datetime as _dt
 import json
 import math
 import signal
@@ -88,12 +89,17 @@ def run(args: argparse.Namespace) -> int:
     out["stats"]["robot_time_clock"] = "simulated" if args.sim else "wall"
     if scene is not None:
         pos, ang = geometry.frame_error(result.base_T_wobj, scene.work_object.base_T_wobj)
-        out["truth_error"] = {"position_mm": round(pos, 6), "orientation_deg": round(math.degrees(ang), 6)}
+        out["truth_error"] = {"position_mm": round(pos, 6),
+                              "orientation_deg": round(math.degrees(ang), 6)}
+        out["tool_point_error"] = _sim_world().score(
+            result.base_T_wobj, result.camera_calibration.view1_base_R_flange)["tool_point_error"]
     if args.json:
         json.dump(out, sys.stdout, indent=2)
         sys.stdout.write("\n")
     else:
         print(summary(result, out.get("truth_error"), out["stats"]["robot_time_clock"]))
+        if "tool_point_error" in out:
+            print(tool_point_line(out["tool_point_error"]))
     return 0
 
 
@@ -152,6 +158,11 @@ def _replace(params: CalibrationParams, **changes) -> CalibrationParams:
     return dataclasses.replace(params, **changes)
 
 
+def _sim_world():
+    from ..sim.world import get_world
+    return get_world("calibrate-cli")
+
+
 def _sim_cell(args):
     from ..sim.plugins import SimCamera, SimRobot
     from ..sim.scene import default_scene, load_scene
@@ -184,6 +195,12 @@ def result_to_json(result: CalibrationResult) -> dict[str, Any]:
                  "rpy_deg": [round(float(v), 6) for v in rpy]}
     d["base_T_wobj"] = [[round(float(v), 6) for v in row] for row in np.asarray(result.base_T_wobj)]
     d["points_mm"] = {k: [round(float(v), 6) for v in p] for k, p in result.points_mm.items()}
+    # what QUALITY,<wobj> reports on the command port for a stored result
+    d["quality"] = {"uncertainty_mm": round(float(result.uncertainty_mm), 6),
+                    "uncertainty_deg": round(math.degrees(result.uncertainty_rad), 6),
+                    "residual_mm": round(float(result.residual_mm), 6),
+                    "points": len(result.points_mm),
+                    "time_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
     return d
 
 
@@ -196,12 +213,26 @@ def summary(result: CalibrationResult, truth: dict | None, clock: str = "simulat
         f"work object {result.work_object}:",
         f"  base_T_wobj  xyz {xyz[0]:.3f} {xyz[1]:.3f} {xyz[2]:.3f} mm, "
         f"rpy {rpy[0]:.4f} {rpy[1]:.4f} {rpy[2]:.4f} deg",
-        f"  uncertainty  {result.uncertainty_mm:.3f} mm, {math.degrees(result.uncertainty_rad):.4f} deg (95 %)",
+        f"  uncertainty  {result.uncertainty_mm:.3f} mm, "
+        f"{math.degrees(result.uncertainty_rad):.4f} deg (95 %)",
         (f"  residual     {result.residual_mm:.3f} mm rms over {len(result.points_mm)} points"
          if len(result.points_mm) > 3 else "  residual     none: three points define the frame"),
         f"  {s.moves} moves, {s.images} images, {s.servo_iterations} servo iterations, "
         f"robot {s.robot_time_s:.1f} s ({clock} clock), compute {s.compute_time_s:.2f} s",
     ]
     if truth:
-        lines.append(f"  truth error  {truth['position_mm']:.4f} mm, {truth['orientation_deg']:.4f} deg")
+        lines.append(f"  truth error  {truth['position_mm']:.4f} mm, "
+                     f"{truth['orientation_deg']:.4f} deg")
     return "\n".join(lines)
+
+
+def tool_point_line(tool: dict) -> str:
+    """One line of the simulator's tool-point error: designated points (max) and the grid (mean
+    / max), through the calibrated frame and through the true one."""
+    def mm(v):
+        return "n/a" if v is None else f"{v:.4f}"
+    c, t = tool["calibrated"], tool["true_frame"]
+    return (f"  tool point   designated max {mm(c['points_max_mm'])} mm (true frame "
+            f"{mm(t['points_max_mm'])}), grid mean/max {mm(c['grid_mean_mm'])}/"
+            f"{mm(c['grid_max_mm'])} mm (true frame {mm(t['grid_mean_mm'])}/"
+            f"{mm(t['grid_max_mm'])})")
