@@ -9,6 +9,14 @@
    history and camera-cache writes). At the end every acknowledged
    result must be in the history and every store file readable.
 
+3. Hostile clients (``--hostile N``): a controller polls ``STATUS`` every 0.1 s on one
+   connection throughout while N clients that never read their replies, N that stall in the
+   middle of a line and 4 N that only connect and hold (several source addresses, far beyond
+   ``max_clients``) arrive in waves; then the daemon's descriptor limit is lowered to a few
+   above what it holds and another wave of connections arrives (fd pressure). The daemon's
+   descriptors and RSS must stay bounded, the controller's connection must never be the one
+   closed, and ``PING`` on a new connection must work when the hostile clients are gone.
+
 Prints crashes (daemon exits other than the kills), lost results and unreadable files.
 Results: docs/benchmarks.md, "Command port".
 
@@ -19,11 +27,14 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import random
 import socket
 import struct
+import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -79,11 +90,124 @@ def bad_input(daemon: DaemonProcess, rng: random.Random, n_lines: int) -> dict:
     return {"lines": n_lines, "replies": replies, "flood_s": flood_s, "calw_after": calw}
 
 
+def _fds(pid: int) -> int:
+    return len(os.listdir(f"/proc/{pid}/fd"))
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def _connect(port: int, source: str, rcvbuf: int | None = None) -> socket.socket | None:
+    sock = socket.socket()
+    try:
+        if rcvbuf:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+        sock.bind((source, 0))
+        sock.settimeout(2.0)
+        sock.connect(("127.0.0.1", port))
+        return sock
+    except OSError:
+        sock.close()
+        return None
+
+
+def hostile_clients(daemon: DaemonProcess, n: int) -> dict:
+    """Section 3 of the module docstring; returns the numbers it prints."""
+    pid, port = daemon.proc.pid, daemon.port
+    stop = threading.Event()
+    controller = {"replies": 0, "failures": [], "max_ms": 0.0}
+
+    def poll():
+        try:
+            with Client(port, timeout=10.0) as c:
+                while not stop.is_set():
+                    t0 = time.perf_counter()
+                    reply = c.ask("STATUS")
+                    controller["max_ms"] = max(controller["max_ms"],
+                                               (time.perf_counter() - t0) * 1000)
+                    if not reply.startswith("OK,STATUS"):
+                        controller["failures"].append(reply)
+                    controller["replies"] += 1
+                    time.sleep(0.1)
+        except Exception as err:  # noqa: BLE001 - the controller's connection closed: the one thing not allowed
+            controller["failures"].append(repr(err))
+
+    base_fds, base_rss = _fds(pid), _rss_mb(pid)
+    peak_fds, peak_rss = base_fds, base_rss
+    thread = threading.Thread(target=poll, daemon=True)
+    thread.start()
+    time.sleep(0.5)
+    held: list[socket.socket] = []
+
+    def sample():
+        nonlocal peak_fds, peak_rss
+        peak_fds, peak_rss = max(peak_fds, _fds(pid)), max(peak_rss, _rss_mb(pid))
+
+    t0 = time.monotonic()
+    for i in range(n):  # never read: a tiny receive buffer, a flood of requests
+        sock = _connect(port, f"127.0.1.{1 + i % 200}", rcvbuf=2048)
+        if sock is not None:
+            sock.setblocking(False)
+            try:
+                sock.send(b"HELP\n" * 6000)
+            except OSError:
+                pass
+            held.append(sock)
+        sample()
+    for i in range(n):  # stalled mid-line
+        sock = _connect(port, f"127.0.2.{1 + i % 200}")
+        if sock is not None:
+            sock.sendall(b"STAT")
+            held.append(sock)
+        sample()
+    for i in range(4 * n):  # connect and hold
+        sock = _connect(port, f"127.0.3.{1 + i % 50}")
+        if sock is not None:
+            held.append(sock)
+        if i % 20 == 0:
+            sample()
+    waves_s = time.monotonic() - t0
+    # fd pressure: the daemon may open only a few descriptors more than it holds now
+    now_fds = _fds(pid)
+    subprocess.run(["prlimit", f"--pid={pid}", f"--nofile={now_fds + 4}:{now_fds + 4}"],
+                   check=True)
+    shed = 0
+    for i in range(4 * n):
+        sock = _connect(port, f"127.0.4.{1 + i % 50}")
+        if sock is None:
+            shed += 1
+        else:
+            held.append(sock)
+        if i % 20 == 0:
+            sample()
+    time.sleep(1.0)
+    sample()
+    for sock in held:
+        sock.close()
+    subprocess.run(["prlimit", f"--pid={pid}", "--nofile=1024:1024"], check=True)
+    time.sleep(2.0)
+    with Client(port, timeout=10.0) as c:
+        ping = c.ask("PING")
+    stop.set()
+    thread.join(10.0)
+    return {"clients": len(held), "waves_s": waves_s, "base_fds": base_fds,
+            "peak_fds": peak_fds, "end_fds": _fds(pid), "base_rss": base_rss,
+            "peak_rss": peak_rss, "end_rss": _rss_mb(pid), "shed": shed,
+            "controller": controller, "ping": ping,
+            "fd_warnings": daemon.log.count("out of file descriptors")}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--restarts", type=int, default=50)
     parser.add_argument("--lines", type=int, default=20000)
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--hostile", type=int, default=100,
+                        help="non-reading and partial-line clients each (0: skip)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.ERROR)  # the store reports interrupted runs: expected
     rng = random.Random(args.seed)
@@ -94,12 +218,25 @@ def main() -> int:
         daemon = DaemonProcess(tmp, "--sim", "--state-dir", str(state), name="flood").start()
         daemon.wait_status(lambda r: r == "OK,STATUS,IDLE", timeout=60)
         flood = bad_input(daemon, rng, args.lines)
+        hostile = hostile_clients(daemon, args.hostile) if args.hostile else None
         if daemon.proc.poll() is not None:
             crashes += 1
         flood_exit = daemon.stop()
         print(f"bad input: {flood['lines']} malformed lines ({flood['replies']} replies) in "
               f"{flood['flood_s']:.1f} s, 64 KiB random bytes, a 1 MB line, 200 half-open/reset "
               f"connections; then CALW: {flood['calw_after']}; exit {flood_exit}")
+        if hostile:
+            h, ctl = hostile, hostile["controller"]
+            print(f"hostile clients: {args.hostile} non-reading + {args.hostile} partial-line "
+                  f"+ {4 * args.hostile} holding in {h['waves_s']:.1f} s, then "
+                  f"{4 * args.hostile} under fd pressure ({h['shed']} refused, "
+                  f"{h['fd_warnings']} fd warnings logged); daemon fds {h['base_fds']} -> peak "
+                  f"{h['peak_fds']} -> {h['end_fds']}, RSS {h['base_rss']:.0f} -> peak "
+                  f"{h['peak_rss']:.0f} -> {h['end_rss']:.0f} MB; controller: "
+                  f"{ctl['replies']} STATUS, {len(ctl['failures'])} failures "
+                  f"{ctl['failures'][:2]}, slowest {ctl['max_ms']:.1f} ms; then {h['ping']}")
+            if ctl["failures"] or not h["ping"].startswith("OK,PING"):
+                crashes += 1
         acknowledged = stored_results(state)[-1:]
         starts, cal_s, lost, wrong_current = [], [], 0, 0
         for cycle in range(args.restarts):

@@ -87,7 +87,7 @@ async def _non_reader(port: int, source: str) -> socket.socket:
     sock.settimeout(2.0)
     try:
         sock.sendall(b"HELP\n" * 6000)
-    except (socket.timeout, OSError):
+    except OSError:  # the send timed out: the buffers are full, as intended
         pass
     return sock
 

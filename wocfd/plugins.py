@@ -278,7 +278,7 @@ class Camera(ABC):
         """Return a grey uint8 frame exposed at or after ``not_before`` within ``timeout_s``."""
 
 
-def _sim_cell_hint(robot: "Robot", message: str) -> str:
+def _sim_cell_hint(robot: Robot, message: str) -> str:
     """For a refused connection to a controller on loopback (127.0.0.N): that is where
     ``wocfd sim-cell`` serves its emulators, so say how to start one."""
     host = getattr(robot, "host", None) or urllib.parse.urlsplit(

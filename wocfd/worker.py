@@ -346,7 +346,7 @@ class DeviceWorker:
             return
         try:
             text = camera.problem()
-        except Exception as err:  # a plugin bug: say so, do not stop the worker
+        except Exception as err:  # noqa: BLE001 - a plugin bug: say so, do not stop the worker
             text = f"camera health check failed: {short(err)}"
         if text != self.camera_error:
             (log.warning if text else log.info)("camera %s", text or "delivers frames again")
