@@ -19,7 +19,8 @@ camera frozen          the stream server sends nothing (HTTP up) while it grabs
 
 Per fault: the time from the fault to the ``CALW`` reply (the run failing), the reply code,
 whether a stop reached the controller after the fault (the emulator's own record: Modbus
-``CMD_CODE`` 2 written, an ITRI ``STOP`` line, a UR ``stopl``), and the time from clearing
+``CMD_CODE`` 2 written, an ITRI ``STOP`` line, a UR ``stopl``), whether the robot stands
+0.5 s after the reply (stopped by wocfd or by the controller itself), and the time from clearing
 the fault until ``STATUS`` is ready again (IDLE/DONE/ERROR) by itself, with nothing but the
 fault's own clearing done. Results: docs/benchmarks.md, "Fault matrix".
 
@@ -105,7 +106,7 @@ class Cell:
             return self.emulator.controller.event_seq
         if self.protocol == "modbus":
             return self.emulator.writes
-        return len(self.emulator.controller.history)
+        return self.emulator.requests  # the history is a bounded deque: count requests
 
     def stopped_since(self, mark) -> bool:
         if self.protocol == "ur":
@@ -114,8 +115,9 @@ class Cell:
         if self.protocol == "modbus":
             return self.emulator.writes > mark and \
                 self.emulator.image[self.emulator.map.address("cmd_code")] == 2
-        lines = list(self.emulator.controller.history)
-        return any(line.split()[0].upper() == "STOP" for line in lines[mark:] if line.split())
+        new = self.emulator.requests - mark
+        lines = list(self.emulator.controller.history)[-new:] if new > 0 else []
+        return any(line.split()[0].upper() == "STOP" for line in lines if line.split())
 
     # faults: inject() returns clear()
     def inject(self, fault: str):
@@ -202,23 +204,29 @@ def one_fault(daemon: DaemonProcess, cell: Cell, fault: str) -> dict:
     thread = None
     if fault == "dropped between moves":
         mark = cell.stop_mark()
-        clear = cell.inject(fault)
         t_fault = time.monotonic()
+        clear = cell.inject(fault)
         time.sleep(0.2)
         calw(daemon.port, out)
     else:
-        thread = threading.Thread(target=calw, args=(daemon.port, out), daemon=True)
-        thread.start()
         camera = fault.startswith("camera")
-        # the camera faults strike while the run grabs, the others while a move runs
-        if not wait(lambda: status(daemon).startswith("OK,STATUS,BUSY") and
-                    (camera or cell.moving()), 60, 0.005):
-            return {**row, "error": "no move seen to fault"}
+        for _ in range(3):  # a CALW refused (05) in the moment a health check reconnects
+            out = {}
+            thread = threading.Thread(target=calw, args=(daemon.port, out), daemon=True)
+            thread.start()
+            # the camera faults strike while the run grabs, the others while a move runs
+            wait(lambda out=out: "t" in out or (status(daemon).startswith("OK,STATUS,BUSY")
+                                                and (camera or cell.moving())), 60, 0.005)
+            if "t" not in out:
+                break
+            wait(lambda: status(daemon).startswith(READY), 60, 0.2)
+        else:
+            return {**row, "error": f"no move to fault: CALW answered {out.get('reply')}"}
         if camera:
             time.sleep(0.3)
         mark = cell.stop_mark()
-        clear = cell.inject(fault)
         t_fault = time.monotonic()
+        clear = cell.inject(fault)
         thread.join(120)
     if "t" not in out:
         clear()
@@ -227,6 +235,9 @@ def one_fault(daemon: DaemonProcess, cell: Cell, fault: str) -> dict:
     row["fail_s"] = out["t"] - t_fault
     row["reply"] = reply.split(",")[2] if reply.startswith("ER,") else reply[:12]
     row["stop"] = cell.stopped_since(mark)
+    time.sleep(0.5)
+    # stopped by wocfd or by the controller itself (a killed controller moves nothing)
+    row["halted"] = "n/a" if fault == "killed and restarted" else not cell.moving()
     row["status_during"] = status(daemon)
     time.sleep(max(0.0, CLEAR_AFTER_S - (time.monotonic() - t_fault)))
     clear()
@@ -267,10 +278,11 @@ def run_protocol(protocol: str, faults: list[str], index: int, tmp: Path) -> lis
 
 def format_row(row: dict) -> str:
     if "error" in row:
-        return f"|{row['protocol']}|{row['fault']}|{row['error']}||||"
+        return f"|{row['protocol']}|{row['fault']}|{row['error']}|||||"
     stop = "yes" if row["stop"] else ("after clearing" if row.get("stop_late") else "no")
+    halted = {True: "yes", False: "**no**"}.get(row["halted"], row["halted"])
     return (f"|{row['protocol']}|{row['fault']}|{row['fail_s']:.2f} s|{row['reply']}|{stop}|"
-            f"{row['ready_s']:.1f} s|")
+            f"{halted}|{row['ready_s']:.1f} s|")
 
 
 def main() -> int:
@@ -286,8 +298,8 @@ def main() -> int:
     faults = [f for f in FAULTS if SHORT[f] in wanted]
     protocols = args.protocols.split(",")
     print("|protocol|fault|run fails after|reply code|stop reached the controller|"
-          "ready again after clearing|")
-    print("|-|-|-|-|-|-|")
+          "robot standing 0.5 s later|ready again after clearing|")
+    print("|-|-|-|-|-|-|-|")
     with tempfile.TemporaryDirectory(prefix="wocfd-faults-") as tmp:
         for i, protocol in enumerate(protocols):
             # the camera is one plugin whatever the robot: its faults once, with the first
