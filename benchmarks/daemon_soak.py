@@ -13,7 +13,8 @@
    connection throughout while N clients that never read their replies, N that stall in the
    middle of a line and 4 N that only connect and hold (several source addresses, far beyond
    ``max_clients``) arrive in waves; then the daemon's descriptor limit is lowered to a few
-   above what it holds and another wave of connections arrives (fd pressure). The daemon's
+   above what it holds (soft ``RLIMIT_NOFILE``) and another wave of connections arrives (fd
+   pressure). The daemon's
    descriptors and RSS must stay bounded, the controller's connection must never be the one
    closed, and ``PING`` on a new connection must work when the hostile clients are gone.
 
@@ -29,9 +30,9 @@ import argparse
 import logging
 import os
 import random
+import resource
 import socket
 import struct
-import subprocess
 import sys
 import tempfile
 import threading
@@ -173,8 +174,8 @@ def hostile_clients(daemon: DaemonProcess, n: int) -> dict:
     waves_s = time.monotonic() - t0
     # fd pressure: the daemon may open only a few descriptors more than it holds now
     now_fds = _fds(pid)
-    subprocess.run(["prlimit", f"--pid={pid}", f"--nofile={now_fds + 4}:{now_fds + 4}"],
-                   check=True)
+    limits = resource.prlimit(pid, resource.RLIMIT_NOFILE)
+    resource.prlimit(pid, resource.RLIMIT_NOFILE, (now_fds + 4, limits[1]))  # soft only
     shed = 0
     for i in range(4 * n):
         sock = _connect(port, f"127.0.4.{1 + i % 50}")
@@ -188,7 +189,7 @@ def hostile_clients(daemon: DaemonProcess, n: int) -> dict:
     sample()
     for sock in held:
         sock.close()
-    subprocess.run(["prlimit", f"--pid={pid}", "--nofile=1024:1024"], check=True)
+    resource.prlimit(pid, resource.RLIMIT_NOFILE, limits)
     time.sleep(2.0)
     with Client(port, timeout=10.0) as c:
         ping = c.ask("PING")
