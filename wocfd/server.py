@@ -696,6 +696,8 @@ class CommandServer:
                         info.blocked_since = time.monotonic()
                         await asyncio.wait_for(writer.drain(), self.write_timeout_s)
                         info.blocked_since = 0.0
+                    else:  # fairness: one request, then the other clients' turn
+                        await asyncio.sleep(0)
                 info.partial = splitter.pending
         except asyncio.TimeoutError:
             log.warning("client %s: dropped, it stopped reading replies", peer)
