@@ -99,6 +99,17 @@ def open_browser(web_port: int, nice: int = 0):
     return driver, profile
 
 
+def cpu_s(pid: int | None) -> float:
+    """CPU seconds (user + system) a process has used so far; 0 when it is gone."""
+    import os
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, TypeError, IndexError, ValueError):
+        return 0.0
+
+
 def camera_fps(driver) -> str:
     try:
         return driver.find_element("id", "fps").text
@@ -140,7 +151,10 @@ def main() -> int:
                        for _ in range(args.clients)]
             for t in pollers:
                 t.start()
+            pids = {"daemon": daemon.proc.pid, "worker": daemon.worker_pid}
+            cpu0 = {name: cpu_s(pid) for name, pid in pids.items()}
             time.sleep(args.seconds)
+            cpu = {name: cpu_s(pid) - cpu0[name] for name, pid in pids.items()}
             fps = camera_fps(browser[0]) if browser else ""
             stop.set()
             for t in pollers:
@@ -160,6 +174,8 @@ def main() -> int:
               + (f", {sum(ok) / len(ok):.1f} s wall each" if ok else ""))
         print(summary("STATUS while BUSY", busy))
         print(summary("STATUS otherwise", other))
+        print("CPU over the run: " + ", ".join(f"{name} {seconds:.1f} s" for name, seconds
+                                               in cpu.items()))
         if args.browser:
             print(f"browser (nice {args.browser_nice}): status page and live camera open; camera "
                   f"page at the end: {fps} fps")

@@ -82,5 +82,13 @@ audit:
   keep_days: 0                  # delete records older than this (0: no age limit)
   images: true                  # false: poses and steps only
 
+# The web page, HTTP API and /metrics (docs/http.md); server.allow applies to it too.
+web:
+  enabled: true
+  bind: 127.0.0.1               # a non-loopback address needs a token while actions are on
+  port: 8020
+  # token: change-me-0123456789  # enables CAL/VERIFY/ABORT on the page; without it: read-only
+  actions: true
+
 state_dir: /var/lib/wocfd       # results, history, camera calibrations, audit records
 log_level: info                 # debug, info, warning or error

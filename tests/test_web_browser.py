@@ -2,8 +2,9 @@
 ``chromium-driver``) driven by Selenium against ``wocfd serve --sim``.
 
 It loads every page, is refused without the token, signs in, starts a calibration from the
-page and sees the progress change and the result appear, runs a VERIFY and sees the drift plot,
-and sees the live camera and an audit image render (not blank). The screenshots it takes are
+page and sees the progress change and the result appear, runs a VERIFY from the page (and a
+second CAL and VERIFY through the command port) and sees the drift plot, and sees the live
+camera and an audit image render (not blank). The screenshots it takes are
 the ones in docs/img/: ``WOCFD_SCREENSHOTS=docs/img`` writes them there.
 
 ``.ci/run`` installs Chromium when it is missing; where it cannot be installed these tests skip
@@ -215,9 +216,15 @@ def test_verify_from_the_page_draws_the_drift_plot(browser, cell, shots):
          d.find_element(By.ID, "state").text.startswith("DONE"), timeout=180,
          what="the VERIFY never finished")
     open_page(browser, cell, "/work-objects/1")
+    points = browser.find_elements(By.CSS_SELECTOR, "#drift-plot .point")
+    assert len(points) == 1 and points[0].tag_name == "rect"
+    # a second CAL (points only) and VERIFY through the command port: three points on the plot
+    assert cell.ask("CALW,1,300") == "OK,CALW,1"
+    assert cell.ask("VERIFY,1").startswith("OK,VERIFY,1,PASS")
+    open_page(browser, cell, "/work-objects/1")
     plot = browser.find_element(By.ID, "drift-plot")
     points = plot.find_elements(By.CSS_SELECTOR, ".point")
-    assert len(points) == 1 and points[0].tag_name == "rect"
+    assert sorted(p.tag_name for p in points) == ["circle", "rect", "rect"]
     assert plot.size["width"] > 300 and plot.size["height"] > 100
     assert "mm" in browser.find_element(By.ID, "current-frame").text
     screenshot(browser, shots, "work-object")
@@ -227,8 +234,8 @@ def test_the_runs_show_each_image_raw_and_annotated(browser, cell, shots):
     open_page(browser, cell, "/runs")
     screenshot(browser, shots, "runs")
     links = browser.find_elements(By.CSS_SELECTOR, "#runs-table a")
-    assert len(links) == 2
-    links[-1].click()  # the CAL
+    assert len(links) == 4
+    links[-1].click()  # the first CAL, with every step
     wait(browser, lambda d: d.find_elements(By.CSS_SELECTOR, "main[data-ready]"))
     assert browser.find_element(By.ID, "run-outcome").text == "DONE"
     pair = browser.find_elements(By.CSS_SELECTOR, ".run-image")[0]

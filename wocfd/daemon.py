@@ -18,6 +18,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Collection
 from dataclasses import dataclass
@@ -98,6 +99,7 @@ class WorkerProcess:
         self.conn: Connection | None = None
         self.exited: asyncio.Future | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._reaping = False
 
     @property
     def alive(self) -> bool:
@@ -115,7 +117,7 @@ class WorkerProcess:
         self.conn = Connection(ours.detach())
         self.exited = self._loop.create_future()
         self.conn.send(("init", {"config": self.config, "log_level": self.log_level}))
-        self._loop.add_reader(self.conn.fileno(), self._readable)
+        threading.Thread(target=self._read, name="from-worker", daemon=True).start()
         log.info("device worker started (pid %d)", self.proc.pid)
 
     def send(self, kind: str, body) -> bool:
@@ -124,25 +126,40 @@ class WorkerProcess:
         try:
             self.conn.send((kind, body))
             return True
-        except OSError:
-            self._lost()
+        except OSError:  # the worker is gone: wake the reader, which closes the connection
+            try:
+                with socket.socket(fileno=os.dup(self.conn.fileno())) as sock:
+                    sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
             return False
 
-    def _readable(self) -> None:
+    def _read(self) -> None:
+        """The worker's messages, read in a thread and handed to the event loop in order. A
+        large message (a live-view frame) can arrive in pieces; a blocking read of it on the
+        event loop would hold up every STATUS meanwhile (docs/benchmarks.md, "Web page")."""
         try:
-            while self.conn.poll():
-                kind, body = self.conn.recv()
-                try:
-                    self.on_message(kind, body)
-                except Exception:  # a bug here must not cut the daemon off from its worker
-                    log.exception("handling %r from the device worker", kind)
+            while True:
+                message = self.conn.recv()
+                self._loop.call_soon_threadsafe(self._handle, *message)
         except (EOFError, OSError):
-            self._lost()
+            pass
+        finally:
+            self.conn.close()  # only this thread closes it
+            try:
+                self._loop.call_soon_threadsafe(self._lost)
+            except RuntimeError:  # the event loop is already closed
+                pass
+
+    def _handle(self, kind: str, body) -> None:
+        try:
+            self.on_message(kind, body)
+        except Exception:  # a bug here must not cut the daemon off from its worker
+            log.exception("handling %r from the device worker", kind)
 
     def _lost(self) -> None:
-        if self.conn is not None and self.exited is not None and not self.exited.done():
-            self._loop.remove_reader(self.conn.fileno())
-            self.conn.close()
+        if not self._reaping and self.exited is not None and not self.exited.done():
+            self._reaping = True
             self._loop.run_in_executor(None, self._reap)
 
     def _reap(self) -> None:
@@ -490,6 +507,8 @@ class Daemon:
             host, port = self.server.address
             log.info("wocfd %s listening on %s:%d (state in %s)", __version__, host, port,
                      self.config.state_dir)
+            tasks.append(asyncio.create_task(self._supervise(), name="worker"))
+            await asyncio.sleep(0)  # the worker starts first: the web page takes a while to import
             if self.config.web.enabled:
                 from .web import WebFace
                 self.web = WebFace(self)
@@ -499,7 +518,6 @@ class Daemon:
                     log.error("web page not started on %s:%d: %s; the command port runs on",
                               self.config.web.bind, self.config.web.port, err)
                     self.web = None
-            tasks.append(asyncio.create_task(self._supervise(), name="worker"))
             interval = watchdog_interval_s()
             if interval:
                 tasks.append(asyncio.create_task(self._watchdog(interval), name="watchdog"))
