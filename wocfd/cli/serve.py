@@ -46,6 +46,13 @@ def register(subparsers) -> None:
     serve.add_argument("--web-token", metavar="T",
                        help="token that enables the web page's actions (overrides web.token)")
     serve.add_argument("--no-web", action="store_true", help="serve no web page")
+    serve.add_argument("--modbus-port", type=int, metavar="N",
+                       help="serve the Modbus/TCP face for PLCs on port N (docs/plc.md; "
+                            "overrides plc.port, turns the face on; 0 = any free port)")
+    serve.add_argument("--opcua-port", type=int, metavar="N",
+                       help="serve the OPC UA face on port N (docs/opcua.md; overrides "
+                            "opcua.port, turns the face on; with --sim the user sim/sim may "
+                            "call methods)")
     serve.set_defaults(func=run_serve)
 
     check = subparsers.add_parser(
@@ -82,6 +89,20 @@ def sim_config(scene_path: str | None, state_dir: Path) -> Config:
     spec = scene.work_object_spec(id=1)
     return Config(source=f"--sim {scene_path or '(default scene)'}", robot=dict(block),
                   camera=dict(block), work_objects={spec.id: spec}, state_dir=state_dir)
+
+
+def face_overrides(cfg: Config, args: argparse.Namespace) -> Config:
+    """``--modbus-port`` and ``--opcua-port``: the face on, on that port."""
+    from ..faces import OpcUaConfig, PlcConfig
+    if getattr(args, "modbus_port", None) is not None:
+        cfg = cfg.replace(plc=dataclasses.replace(cfg.plc or PlcConfig(), port=args.modbus_port))
+    if getattr(args, "opcua_port", None) is not None:
+        opcua = dataclasses.replace(cfg.opcua or OpcUaConfig(), port=args.opcua_port)
+        if args.sim and not opcua.users:
+            from ..faces import SIM_OPCUA_USERS
+            opcua = dataclasses.replace(opcua, users=dict(SIM_OPCUA_USERS))
+        cfg = cfg.replace(opcua=opcua)
+    return cfg
 
 
 def run_serve(args: argparse.Namespace) -> int:
@@ -127,7 +148,7 @@ def run_serve(args: argparse.Namespace) -> int:
                     enabled=web.enabled and not args.no_web)
                 if web.problem():
                     raise ValueError(f"web: {web.problem()}")
-            return cfg.replace(server=server, web=web)
+            return face_overrides(cfg.replace(server=server, web=web), args)
 
         try:
             config = overrides(config)
