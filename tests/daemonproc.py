@@ -86,8 +86,10 @@ class DaemonProcess:
                 if listening_at is None:
                     listening_at = time.monotonic()
                 web = WEB.search(text)
-                # the web page starts right after the command port, unless it is switched off
-                if web or time.monotonic() - listening_at > 3.0:
+                # the web page starts right after the command port (its imports take a few
+                # seconds on a loaded machine), unless it is switched off
+                if web or "--no-web" in self.serve_args or \
+                        time.monotonic() - listening_at > 30.0:
                     self.web_port = int(web.group(1)) if web else 0
                     return self
             if self.proc.poll() is not None:

@@ -3,6 +3,7 @@ detector is reported (a regression check in the style of gpsd's recorded logs)."
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -12,7 +13,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from wocfd.calibration import engine
 from wocfd.replay import ReplayError, replay_run
 
 RUNS = Path(__file__).parent / "data" / "runs"
@@ -26,14 +26,19 @@ def test_a_recorded_run_replays_exactly(name):
     np.testing.assert_array_equal(report.replayed_base_T_wobj, report.recorded_base_T_wobj)
 
 
-def test_a_changed_detector_shows_as_differences():
-    def shifted(image, predicted, gate_px):  # a detector that moved by a twentieth of a pixel
-        found = engine.locate_feature(image, predicted, gate_px)
-        return type(found)(**{**found.__dict__, "u": found.u + 0.05})
+def test_a_changed_detector_shows_as_differences(monkeypatch):
+    from wocfd import vision
 
-    report = replay_run(RUNS / "verify", locate=shifted)
+    def shift(detection):  # a detector that moved by a twentieth of a pixel
+        return dataclasses.replace(detection, u=detection.u + 0.05)
+
+    find_cusp, detect_cusps = vision.find_cusp, vision.detect_cusps
+    monkeypatch.setattr(vision, "find_cusp", lambda *a, **k: shift(find_cusp(*a, **k)))
+    monkeypatch.setattr(vision, "detect_cusps",
+                        lambda *a, **k: [shift(d) for d in detect_cusps(*a, **k)])
+    report = replay_run(RUNS / "verify")
     wheres = [d.where for d in report.differences]
-    assert any("cusp px" in w for w in wheres)
+    assert sum("cusp px" in w for w in wheres) == 8          # every image of the run
     assert "frame" in wheres or any("commanded" in w for w in wheres)
     assert not report.identical
 

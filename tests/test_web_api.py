@@ -14,6 +14,7 @@ from daemonproc import DaemonProcess
 from prometheus_client.parser import text_string_to_metric_families
 from web_helpers import Http
 
+from wocfd.calibration.machine import TRANSITIONS
 from wocfd.config import parse_config
 from wocfd.errors import ConfigError
 
@@ -58,8 +59,8 @@ def test_status_is_the_command_ports_status(cell):
     diagram = web.get("/api/v1/machine")
     ids = {n["id"] for n in diagram["nodes"]}
     assert {"IDLE", "POINTS", "DONE", "FAILED", "ABORTED"} <= ids
-    assert {"from": "IDLE", "to": "POINTS", "event": "START_WITH_CAMERA", "side": False} in \
-        diagram["edges"]
+    assert {(e["from"], e["event"], e["to"]) for e in diagram["edges"]} == \
+        {(a.value, event.value, b.value) for (a, event), b in TRANSITIONS.items()}
 
 
 def test_work_objects_give_the_command_ports_numbers(calibrated):

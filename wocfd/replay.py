@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 from pathlib import Path
 from typing import Any
 
@@ -94,18 +95,34 @@ def params_to_dict(params: CalibrationParams) -> dict[str, Any]:
 
 
 def params_from_dict(doc: dict[str, Any]) -> CalibrationParams:
-    doc = dict(doc)
-    if doc.get("target_px") is not None:
-        doc["target_px"] = tuple(float(v) for v in doc["target_px"])
-    return CalibrationParams(**doc)
+    return _dataclass_from_dict(CalibrationParams, doc)
+
+
+def _dataclass_from_dict(cls: type, doc: dict[str, Any]):
+    """The inverse of ``dataclasses.asdict`` for the parameter types (nested dataclasses and
+    tuples; JSON gave lists)."""
+    hints = typing.get_type_hints(cls)
+    values = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in doc:
+            continue  # recorded by an older wocfd: the default
+        value, hint = doc[f.name], hints[f.name]
+        if dataclasses.is_dataclass(hint) and isinstance(value, dict):
+            value = _dataclass_from_dict(hint, value)
+        elif isinstance(value, list):
+            value = tuple(value)
+        values[f.name] = value
+    return cls(**values)
 
 
 def replay_inputs(spec: WorkObjectSpec, params: CalibrationParams,
-                  camera_calibration: CameraCalibration | None) -> dict[str, Any]:
-    """What the audit record keeps under ``"replay"`` besides the images, moves and poses."""
+                  camera_calibration: CameraCalibration | None,
+                  camera_moved: str = "recalibrate") -> dict[str, Any]:
+    """What the audit record keeps under ``"replay"`` besides the images, moves and poses:
+    the arguments the engine was called with."""
     return {"work_object": spec_to_dict(spec), "calibration": params_to_dict(params),
             "camera_calibration": None if camera_calibration is None else
-            camera_calibration.to_dict()}
+            camera_calibration.to_dict(), "camera_moved": camera_moved}
 
 
 # --- replaying -------------------------------------------------------------------------------
@@ -260,11 +277,10 @@ class ReplayReport:
                                  "replayed": str(d.replayed)} for d in self.differences]}
 
 
-def replay_run(run_dir: str | Path, locate=None) -> ReplayReport:
-    """Re-run the detections and the math of the run recorded in ``run_dir``.
+def replay_run(run_dir: str | Path) -> ReplayReport:
+    """Re-run the detections and the math of the run recorded in ``run_dir``, with the engine
+    as ``wocfd.calibration.engine.calibrate`` builds it.
 
-    :param locate: the feature locator to use instead of the engine's (tests show that a
-        changed detector is reported)
     :raises ReplayError: the record lacks what a replay needs
     :raises StoreError: the record is unreadable
     """
@@ -293,8 +309,7 @@ def replay_run(run_dir: str | Path, locate=None) -> ReplayReport:
         run_cls = PaperRun
     run = run_cls(robot, camera, spec, params, None if params.method == "paper" else cached,
                   comparer, None)
-    if locate is not None:
-        run.locate = locate
+    run.camera_moved_action = inputs.get("camera_moved", "recalibrate")
     replayed, message, outcome = None, "", "DONE"
     try:
         replayed = run.run().base_T_wobj

@@ -463,11 +463,12 @@ class DeviceWorker:
             raise CommandError(ErrorCode.NOT_READY, "robot or camera not ready")
         if job.abort.is_set():
             raise CalibrationAborted("START", job.abort_reason or "aborted")
-        observer.audit.note("replay", replay_inputs(spec, config.calibration, cached))
+        camera_moved = "fail" if job.verb == "VERIFY" else "recalibrate"
+        observer.audit.note("replay", replay_inputs(spec, config.calibration, cached,
+                                                    camera_moved))
         result = engine(RecordingRobot(self.robot, observer.audit), self.camera, spec,
                         config.calibration, camera_calibration=cached, observer=observer,
-                        abort=job.abort,
-                        camera_moved="fail" if job.verb == "VERIFY" else "recalibrate")
+                        abort=job.abort, camera_moved=camera_moved)
         summary = result.to_dict()
         if job.verb == "VERIFY":
             drift_mm, drift_rad = geometry.frame_error(result.base_T_wobj,
