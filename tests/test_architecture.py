@@ -16,6 +16,8 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 #: source directory -> the package it installs as (pyproject.toml, [tool.setuptools.package-dir])
@@ -167,3 +169,15 @@ def test_the_core_needs_no_command_module():
     bad = sorted(f"{m} imports {name}" for m in FILES if not within(m, "wocfd.cli")
                  and m != "wocfd.__main__" for name in IMPORTS[m] if within(name, "wocfd.cli"))
     assert not bad, "\n".join(bad)
+
+
+def test_every_source_folder_is_a_listed_package():
+    # a folder setuptools finds but pyproject.toml does not list is left out of the wheel, with a
+    # 'package would be ignored' warning on every install (scenes/ and web/static/ were)
+    tomllib = pytest.importorskip("tomllib")
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+                 ["packages"])
+    folders = {module_name(folder / "__init__.py") for directory in SOURCE_DIRS
+               for folder in [ROOT / directory, *(ROOT / directory).rglob("*")]
+               if folder.is_dir() and folder.name != "__pycache__"}
+    assert sorted(folders - listed) == []
