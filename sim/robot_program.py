@@ -187,12 +187,13 @@ def run_program(world, conv: str, command: tuple[str, int], program: tuple[str, 
                 kind, fields = parse_next_reply(conv, reply)
                 if kind == "WAIT":
                     # wocfd has this program's pose now: start the run (once a second while
-                    # the daemon still says NOTREADY, as it does until it has seen the pose)
+                    # the daemon still says not ready, 05, as it does until it has seen the
+                    # pose, or busy, 04, while it wraps up a run that just ended)
                     if not started and time.monotonic() - last_try >= 1.0:
                         last_try = time.monotonic()
                         answer = cmd.ask(f"CAL,{wobj}" + (",FULL" if full else ""))
                         started = answer.startswith("OK")
-                        if not started and (not answer.startswith("ER,CAL,05") or
+                        if not started and (answer[:9] not in ("ER,CAL,05", "ER,CAL,04") or
                                             time.monotonic() > deadline):
                             return Outcome(False, f"CAL refused: {answer}")
                     continue

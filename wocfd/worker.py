@@ -361,14 +361,14 @@ class DeviceWorker:
         self.job = None
         if code is ErrorCode.CAMERA_ERROR and self.camera is not None:
             close_quietly(self.camera)  # a camera that failed once is opened afresh
+        self.send("finished", {"run_id": job.run_id, "code": code, "message": message,
+                               **outcome.get("verify", {})})
         finished = getattr(self.robot, "run_finished", None)
-        if finished is not None:  # a robot whose own program moves is told the run ended
-            try:
+        if finished is not None:  # a robot whose own program moves is told the run ended,
+            try:                  # after the daemon (the program may start the next run)
                 finished(job.wobj, code, message)
             except Exception as err:
                 log.error("telling the robot the run ended: %s", err)
-        self.send("finished", {"run_id": job.run_id, "code": code, "message": message,
-                               **outcome.get("verify", {})})
 
     def calibrate(self, job: WorkerJob, config: Config, spec, observer) -> dict:
         engine = _engine()

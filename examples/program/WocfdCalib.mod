@@ -56,13 +56,15 @@ MODULE WocfdCalib
             report := "NEXT";
             IF StrPart(reply, 1, 4) = "WAIT" THEN
                 ! wocfd has the pose: start the run once (ER,CAL,05 for a second or two
-                ! after connecting: the daemon has not seen the pose yet; retry).
+                ! after connecting: the daemon has not seen the pose yet; 04 right after
+                ! an earlier run: retry).
                 IF NOT started THEN
                     reply := Ask(cmdSock, 2, "CAL," + NumToStr(wobjId, 0));
                     started := StrPart(reply, 1, 6) = "OK,CAL";
                     IF NOT started THEN
                         tries := tries + 1;
-                        IF StrPart(reply, 1, 9) <> "ER,CAL,05" OR tries > 20 THEN
+                        IF (StrPart(reply, 1, 9) <> "ER,CAL,05" AND StrPart(reply, 1, 9) <> "ER,CAL,04")
+                                OR tries > 20 THEN
                             ErrWrite "wocfd", "CAL refused: " + reply;
                             Stop;
                         ENDIF
