@@ -266,3 +266,17 @@ def test_options_are_checked():
         ProgramRobot(hold_s=0.6)
     with pytest.raises(ValueError, match="terminator"):
         ProgramRobot(terminator="NUL")
+
+
+@pytest.mark.parametrize("convention", list(Convention))
+def test_the_longest_move_line_fits_79_characters(convention):
+    from wocfd.conventions import format_pose, format_speed
+    from wocfd.drivers.program import _Move
+    from wocfd.safety import MotionSpeed
+
+    worst = geometry.make_transform(geometry.axis_angle_to_matrix([-1, -2, -3], 2.0),
+                                    [-9999.999, -9999.999, -9999.999])
+    fields = format_speed(convention, MotionSpeed(999.0, math.radians(999.0))) + \
+        format_pose(convention, worst)
+    line = ProgramRobot._format_move(convention, _Move(9, fields, worst))
+    assert len(line) <= 79, line
