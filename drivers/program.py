@@ -76,6 +76,7 @@ class _Move:
     number: int
     fields: list[str]                 # speeds and pose, already in the session's convention
     target: np.ndarray
+    session: _Session | None = None  # the connection it is meant for
     taken: bool = False
     withdrawn: bool = False
 
@@ -205,7 +206,7 @@ class ProgramRobot(Robot):
                           conventions.format_pose(s.convention, base_T_flange))
             except ValueError as err:
                 raise ProtocolError(f"cannot send the move: {err}") from err
-            move = _Move(self._next_number, fields, base_T_flange)
+            move = _Move(self._next_number, fields, base_T_flange, s)
             line = self._format_move(s.convention, move)
             if len(line) > MAX_REPLY:
                 raise ProtocolError(f"MOVE line of {len(line)} characters exceeds {MAX_REPLY}")
@@ -425,7 +426,7 @@ class ProgramRobot(Robot):
                         self._outcome = None
                         return self._format_outcome(conv, kind, wobj, code, message), False
                     move = self._move
-                    if move is not None:
+                    if move is not None and move.session is s:
                         self._move = None
                         move.taken = True
                         s.sent_move, s.in_motion = move.number, True
