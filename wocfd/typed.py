@@ -18,26 +18,60 @@ from typing import Any
 from .errors import ConfigError
 
 
+def require_positive(**values: float) -> None:
+    """Check that every value is a positive number (NaN is not).
+
+    :raises ValueError: naming the first that is not
+    """
+    for name, value in values.items():
+        if not value > 0.0:
+            raise ValueError(f"{name} must be positive, got {value!r}")
+
+
 def typed_arguments(cls: type, options: Mapping[str, Any], *, file: str, key: str,
                     reserved: frozenset[str] = frozenset()) -> dict[str, Any]:
     """Check ``options`` against the keyword parameters of ``cls.__init__``; return them with
     ints widened to floats where a float is expected and lists turned into tuples where a tuple
-    is expected."""
+    is expected.
+
+    :raises ConfigError: the first problem :func:`argument_errors` finds
+    """
+    arguments, errors = argument_errors(cls, options, file=file, key=key, reserved=reserved)
+    if errors:
+        raise errors[0]
+    return arguments
+
+
+def argument_errors(cls: type, options: Mapping[str, Any], *, file: str, key: str,
+                    reserved: frozenset[str] = frozenset(),
+                    owner: str = "") -> tuple[dict[str, Any], list[ConfigError]]:
+    """The options that fit the keyword parameters of ``cls.__init__`` (converted as by
+    :func:`typed_arguments`) and every problem with the others: unknown, mistyped, missing.
+    ``owner`` (a plugin name) goes into the messages."""
     params = {n: p for n, p in inspect.signature(cls.__init__).parameters.items()
               if n != "self" and p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)
               and n not in reserved}
-    hints = typing.get_type_hints(cls.__init__)
-    out: dict[str, Any] = {}
+    try:
+        hints = typing.get_type_hints(cls.__init__)
+    except Exception:  # noqa: BLE001 (unresolvable annotations in third-party code: names only)
+        hints = {}
+    of = f" of {owner!r}" if owner else ""
+    arguments: dict[str, Any] = {}
+    errors: list[ConfigError] = []
     for name, value in options.items():
         if name not in params:
             accepted = ", ".join(sorted(params)) or "none"
-            raise ConfigError(file, f"{key}.{name}", f"unknown option (accepted: {accepted})")
-        out[name] = coerce(value, hints.get(name, Any), file=file, key=f"{key}.{name}")
-    missing = [n for n, p in params.items() if p.default is inspect.Parameter.empty
-               and n not in out]
-    if missing:
-        raise ConfigError(file, f"{key}.{missing[0]}", "required option is missing")
-    return out
+            errors.append(ConfigError(file, f"{key}.{name}",
+                                      f"unknown option{of} (accepted: {accepted})"))
+            continue
+        try:
+            arguments[name] = coerce(value, hints.get(name, Any), file=file, key=f"{key}.{name}")
+        except ConfigError as err:
+            errors.append(err)
+    errors.extend(ConfigError(file, f"{key}.{name}", f"required option{of} is missing")
+                  for name, p in params.items()
+                  if p.default is inspect.Parameter.empty and name not in options)
+    return arguments, errors
 
 
 def coerce(value: Any, hint: Any, *, file: str, key: str) -> Any:
@@ -96,6 +130,10 @@ def coerce(value: Any, hint: Any, *, file: str, key: str) -> Any:
         if isinstance(value, str):
             return value
         raise ConfigError(file, key, f"must be a string, got {value!r}")
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+        if isinstance(value, hint):
+            return value
+        return dataclass_from_mapping(hint, value, file=file, key=key)    # a nested block
     if isinstance(hint, type) and isinstance(value, hint):
         return value
     raise ConfigError(file, key, f"must be {getattr(hint, '__name__', hint)}, got {value!r}")
@@ -148,6 +186,9 @@ def dataclass_to_mapping(obj: Any) -> dict[str, Any]:
     out = {}
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            out[f.name] = dataclass_to_mapping(value)
+            continue
         if file_key(f.name) != f.name:
             value = (type(value)(math.degrees(v) for v in value)
                      if isinstance(value, (list, tuple)) else
