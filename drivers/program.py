@@ -276,7 +276,7 @@ class ProgramRobot(Robot):
         while listener is not None and self._listener is listener:
             try:
                 sock, addr = listener.accept()
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError:
                 return
@@ -316,7 +316,7 @@ class ProgramRobot(Robot):
             while not s.closed:
                 try:
                     data = s.sock.recv(4096)
-                except socket.timeout:
+                except TimeoutError:
                     if time.monotonic() > deadline:
                         self._drop(s, f"silent for {timeout:g} s")
                         return

@@ -90,10 +90,8 @@ def text_to_pose(conv: str, numbers: list[float]) -> np.ndarray:
         r = np.eye(3) if np.linalg.norm(v) == 0 else geometry.axis_angle_to_matrix(v, angle)
         return geometry.make_transform(r, np.array([x, y, z]))
     a, b, c = (math.radians(v) for v in rot)
-    if conv == "KUKA":
-        r = _rz(a) @ _ry(b) @ _rx(c)
-    else:                                      # FANUC W,P,R and RPY roll,pitch,yaw
-        r = _rz(c) @ _ry(b) @ _rx(a)
+    # KUKA A,B,C: Rz(A) Ry(B) Rx(C); FANUC W,P,R and RPY roll,pitch,yaw: Rz(R) Ry(P) Rx(W)
+    r = _rz(a) @ _ry(b) @ _rx(c) if conv == "KUKA" else _rz(c) @ _ry(b) @ _rx(a)
     return geometry.make_transform(r, np.array([x, y, z]))
 
 

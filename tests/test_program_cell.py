@@ -58,7 +58,7 @@ class Cell:
              *program_args],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         assert "camera stream" in self.program.stdout.readline()
-        self._log = open(self.log_path, "wb")
+        self._log = open(self.log_path, "wb")  # noqa: SIM115 (closed in close())
         self.daemon = subprocess.Popen(
             [sys.executable, "-m", "wocfd", "serve", "--config",
              str(write_config(tmp_path, move_timeout_s))],
@@ -142,7 +142,6 @@ def test_whole_calibrations_moved_by_the_robot_program_in_each_convention(cell, 
     assert len(frames) == len(CONVENTIONS)
     ref_mm, ref_rad = reference
     for outcome, frame_line in zip(outcomes, frames):
-        conv = outcome["convention"]
         assert outcome["ok"], (outcome, c.log[-3000:])
         assert outcome["moves"] >= 10
         # JPEG stream images and another noise draw than in-process: docs/benchmarks.md

@@ -166,7 +166,7 @@ def test_ur_programs_get_tuples_in_metres(robot, program):
 def _try(fn, *args):
     try:
         fn(*args)
-    except Exception as err:  # handed back to the test thread
+    except Exception as err:  # noqa: BLE001 (handed back to the test thread)
         return err
     return None
 

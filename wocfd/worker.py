@@ -439,7 +439,7 @@ class DeviceWorker:
         if finished is not None:  # a robot whose own program moves is told the run ended,
             try:                  # after the daemon (the program may start the next run)
                 finished(job.wobj, code, message)
-            except Exception as err:
+            except Exception as err:  # noqa: BLE001 (a plugin bug must not stop the worker)
                 log.error("telling the robot the run ended: %s", err)
 
     def calibrate(self, job: WorkerJob, config: Config, spec, observer) -> dict:
