@@ -267,17 +267,19 @@ def main(argv: list[str] | None = None) -> int:
     from .world import SimWorld
 
     scene = load_scene(args.scene) if args.scene else default_scene()
-    world = SimWorld(scene)
-    stream = start_stream(world, host=args.stream_host, port=args.stream_port)
+    cell = _Cell(scene, SimWorld)
+    stream = start_stream(cell, host=args.stream_host, port=args.stream_port)
     print(f"robot-program: camera stream {stream.url}", flush=True)
     transcript: list[str] = []
     failed = False
     try:
-        for conv in args.convention:
-            outcome = run_program(world, conv, args.command, args.program, args.wobj,
+        for i, conv in enumerate(args.convention):
+            if i:
+                cell.restart()
+            outcome = run_program(cell.world, conv, args.command, args.program, args.wobj,
                                   time_scale=args.time_scale, transcript=transcript,
                                   vanish_after=args.vanish_after, full=args.full)
-            _print_outcome(world, conv, outcome, args.json)
+            _print_outcome(cell.world, conv, outcome, args.json)
             failed = failed or not outcome.ok
     finally:
         stream.close()
@@ -285,6 +287,29 @@ def main(argv: list[str] | None = None) -> int:
             with open(args.transcript, "w", encoding="ascii") as f:
                 f.write("\n".join(transcript) + "\n")
     return 1 if failed else 0
+
+
+class _Cell:
+    """What the camera stream shows: the current world. Every run after the first starts in a
+    fresh world of the same scene (robot at its start pose, the same noise), so the runs of
+    several conventions are comparable with each other and with an in-process run."""
+
+    def __init__(self, scene, make_world):
+        self.scene, self.make_world = scene, make_world
+        self.world = make_world(scene)
+
+    def restart(self) -> None:
+        self.world = self.make_world(self.scene)
+
+    def render(self):
+        return self.world.render()
+
+    @property
+    def clock(self):
+        return self                 # the stream keeps clock.now: follow the current world
+
+    def now(self) -> float:
+        return self.world.clock.now()
 
 
 def _print_outcome(world, conv: str, outcome: Outcome, as_json: bool) -> None:
