@@ -153,6 +153,8 @@ def test_whole_calibrations_moved_by_the_robot_program_in_each_convention(cell, 
     moves = [line for line in lines if line.startswith("program < (1,")]
     assert moves, "the UR program got its MOVEs as tuples"
     assert any(line.startswith("program < MOVE,") for line in lines)
+    # the paper-table2 45 deg second view is out of the 7A6's reach: refused, another one taken
+    assert any(line.startswith("program > REFUSE,") for line in lines)
     # the last frame the program read is the daemon's stored result
     result = [float(v) for v in c.ask("RESULT,1").split(",")[3:6]]
     assert np.allclose(outcomes[-1]["frame"][:3], result, atol=2e-3)

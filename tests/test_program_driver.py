@@ -280,3 +280,33 @@ def test_the_longest_move_line_fits_79_characters(convention):
         format_pose(convention, worst)
     line = ProgramRobot._format_move(convention, _Move(9, fields, worst))
     assert len(line) <= 79, line
+
+
+def test_refuse_is_an_unreachable_target_and_keeps_the_link(robot):
+    from wocfd.errors import UnreachableError
+
+    p = Program(robot.address, "KUKA")
+    assert p.ask("HELLO,KUKA") == "OK,HELLO,KUKA"
+    p.next()
+    target = START.copy()
+    target[0, 3] += 50.0
+    result = {}
+    mover = threading.Thread(target=lambda: result.setdefault(
+        "error", _try(robot.move_linear, target)))
+    mover.start()
+    reply = p.next()
+    while not reply.startswith("MOVE"):
+        reply = p.next()
+    number = reply.split(",")[1]
+    p.done = int(number)                                           # echoed from now on
+    # not run: the flange is where it was
+    assert p.ask(",".join(["REFUSE", number, *format_pose(Convention.KUKA, p.pose)])) == "WAIT"
+    mover.join(5.0)
+    assert isinstance(result["error"], UnreachableError)
+    asking = threading.Thread(target=p.next)                       # the program goes on
+    asking.start()
+    assert np.allclose(robot.flange_pose(), START, atol=1e-3)      # still connected, fresh
+    asking.join(5.0)
+    assert p.ask(",".join(["REFUSE", number, *format_pose(Convention.KUKA, p.pose)])) \
+        == "ER,REFUSE,03,no MOVE to refuse"
+    p.close()
