@@ -76,14 +76,15 @@ def through_programs(scene_path: str, tmp: Path) -> list[dict]:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--seeds", type=int, default=3, help="how many seeds")
+    p.add_argument("--first-seed", type=int, default=1)
     a = p.parse_args()
     base = yaml.safe_load(resources.files("wocfd.sim").joinpath("scenes/paper-table2.yaml")
                           .read_text())
     rows: dict[str, list[tuple[float, float, float]]] = {"sim": [], **{c: [] for c in
                                                                        CONVENTIONS}}
     with tempfile.TemporaryDirectory() as tmp_name:
-        for seed in range(1, a.seeds + 1):
+        for seed in range(a.first_seed, a.first_seed + a.seeds):
             tmp = Path(tmp_name) / f"seed{seed}"
             tmp.mkdir()
             path = tmp / "scene.yaml"
