@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,23 +24,16 @@ SCENE = str(resources.files("wocfd.sim").joinpath("scenes/paper-table2.yaml"))
 COMMAND_PORT, PROGRAM_PORT, STREAM_PORT = 15020, 15021, 18090
 
 
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "program-sim-cell.yaml"
+
+
 def write_config(tmp_path, move_timeout_s=60.0):
-    config = {
-        "robot": {"driver": "program", "port": PROGRAM_PORT, "move_timeout_s": move_timeout_s},
-        "camera": {"driver": "stream", "url": f"http://127.0.0.1:{STREAM_PORT}/stream.mjpg",
-                   "latency_s": 0.2},
-        "work_objects": [{
-            "id": 1, "name": "paper-table2",
-            "nominal": {"xyz": [492.0, 70.0, 90.0], "rpy_deg": [180.0, 0.0, -36.0]},
-            "points": {"origin": [0.0, 0.0, 0.0], "x_axis": [136.0, 0.0, 0.0],
-                       "xy_plane": [191.688, 133.256, 0.0]},
-            "standoff_mm": 250.0}],
-        "safety": {"envelope_min_mm": [100.0, -450.0, 100.0],
-                   "envelope_max_mm": [850.0, 450.0, 750.0]},
-        "server": {"bind": "127.0.0.1", "port": COMMAND_PORT},
-        "state_dir": str(tmp_path / "state"),
-        "log_level": "info",
-    }
+    """examples/program-sim-cell.yaml on this test's ports and state directory."""
+    config = yaml.safe_load(EXAMPLE.read_text())
+    config["robot"].update(port=PROGRAM_PORT, move_timeout_s=move_timeout_s)
+    config["camera"]["url"] = f"http://127.0.0.1:{STREAM_PORT}/stream.mjpg"
+    config["server"]["port"] = COMMAND_PORT
+    config["state_dir"] = str(tmp_path / "state")
     path = tmp_path / "program-cell.yaml"
     path.write_text(yaml.safe_dump(config))
     return path
