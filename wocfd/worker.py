@@ -438,14 +438,14 @@ class DeviceWorker:
         self.job = None
         if code is ErrorCode.CAMERA_ERROR and self.camera is not None:
             close_quietly(self.camera)  # a camera that failed once is opened afresh
-        finished = getattr(self.robot, "run_finished", None)
-        if finished is not None:  # a robot whose own program moves is told the run ended
-            try:
-                finished(job.wobj, code, message)
-            except Exception as err:  # noqa: BLE001 (the run's outcome still goes out)
-                log.error("telling the robot the run ended: %s", err)
         self.send("finished", {"run_id": job.run_id, "code": code, "message": message,
                                **outcome.get("verify", {})})
+        finished = getattr(self.robot, "run_finished", None)
+        if finished is not None:  # a robot whose own program moves is told the run ended,
+            try:                  # after the daemon (the program may start the next run)
+                finished(job.wobj, code, message)
+            except Exception as err:  # noqa: BLE001 (a plugin bug must not stop the worker)
+                log.error("telling the robot the run ended: %s", err)
 
     def calibrate(self, job: WorkerJob, config: Config, spec, observer) -> dict:
         identity = camera_identity(dict(config.robot), dict(config.camera))
