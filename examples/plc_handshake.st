@@ -10,8 +10,9 @@
   is the 1-based 4x address, 40001 + the protocol address of docs/plc.md). With another client
   block (Codesys ModbusTCP client, Beckhoff ModbusTcpReadRegs/WriteRegs) replace the two
   calls in ModbusRead / ModbusWrite; nothing else depends on the vendor.
-  The example has not been run on a PLC; the handshake it follows is the one the wocfd test
-  suite drives (tests/test_plc_modbus.py).
+  The example has not been run on a PLC. It parses with blark 0.8.3 (an IEC 61131-3 parser
+  with the TwinCAT grammar: `blark parse examples/plc_handshake.st`), and the handshake it
+  follows is the one the wocfd test suite drives (tests/test_plc_modbus.py).
 *)
 
 FUNCTION_BLOCK FB_Wocfd
