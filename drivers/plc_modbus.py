@@ -167,7 +167,12 @@ class ModbusFace(Face):
             logging.getLogger("pymodbus").setLevel(logging.WARNING)
         self._server = _Server(devices, address=(self.settings.bind, self.settings.port),
                                allowed=self._allowed)
-        await self._server.serve_forever(background=True)
+        try:
+            await self._server.serve_forever(background=True)
+        except RuntimeError as err:  # pymodbus's word for a port it could not bind
+            await self.close()
+            raise OSError(f"cannot listen on {self.settings.bind}:{self.settings.port} "
+                          f"({err})") from err
         log.info("Modbus/TCP face: unit %d, session %d, register map %d (docs/plc.md)",
                  self.settings.unit, self.session, MAP_VERSION)
 

@@ -87,11 +87,19 @@ class Changes:
         self.values.append(value.Text if isinstance(value, ua.LocalizedText) else value)
 
 
+#: the faces are under test, not the acceptance gates: the default scene's runs with a cached
+#: camera calibration come close to the default 0.3 mm (tests/test_calibration*.py test them)
+LOOSE_GATES = {"accept": {"max_uncertainty_mm": 1.0, "max_uncertainty_deg": 0.5}}
+
+
 @pytest.fixture(scope="module")
 def cell(tmp_path_factory):
+    """One simulated cell with the OPC UA face (user sim, password sim), shared in order."""
     workdir = tmp_path_factory.mktemp("opcua-cell")
-    daemon = DaemonProcess(workdir, "--sim", "--state-dir", str(workdir / "state"),
-                           "--opcua-port", "0").start()
+    path = workdir / "wocfd.yaml"
+    path.write_text(yaml.safe_dump(config_mapping(
+        workdir, calibration=LOOSE_GATES, opcua={"users": {"sim": hash_password("sim")}})))
+    daemon = DaemonProcess(workdir, "--config", str(path), "--opcua-port", "0").start()
     url = endpoint(daemon)
     yield daemon, url
     assert daemon.stop() == 0
@@ -132,6 +140,20 @@ def test_browse_the_vision_system_and_anonymous_calls_are_refused(cell):
     asyncio.run(main())
     assert daemon.ask("STATUS") == "OK,STATUS,IDLE"
     assert "work object 1 started" not in daemon.log
+
+
+def test_the_example_client_calibrates_and_prints_the_frame(cell):
+    daemon, url = cell
+    script = Path(__file__).resolve().parents[1] / "examples" / "opcua_calibrate.py"
+    run = subprocess.run([sys.executable, str(script), url, "--user", "sim", "--password",
+                          "sim", "--full"], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "state: SingleExecution" in run.stdout and "frame base_T_wobj: x " in run.stdout
+    xyz = [float(v) for v in daemon.ask("RESULT,1").split(",")[3:6]]
+    assert f"x {xyz[0]:.3f} y {xyz[1]:.3f} z {xyz[2]:.3f} mm" in run.stdout
+    bad = subprocess.run([sys.executable, str(script), url, "--user", "sim", "--password",
+                          "sim", "--wobj", "7"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 1 and "03,no work object 7" in bad.stderr
 
 
 def test_calibrate_verify_and_abort_through_methods_and_watch_the_states(cell):
@@ -194,20 +216,6 @@ def test_calibrate_verify_and_abort_through_methods_and_watch_the_states(cell):
     assert abs(created.timestamp() - time.time()) < 300
     assert verdict == "PASS" and 0.0 <= drift[0] < 0.5 and 0.0 <= drift[1] < 0.1
     assert daemon.ask("STATUS") == "OK,STATUS,ERROR,CAL,1,12"
-
-
-def test_the_example_client_calibrates_and_prints_the_frame(cell):
-    daemon, url = cell
-    script = Path(__file__).resolve().parents[1] / "examples" / "opcua_calibrate.py"
-    run = subprocess.run([sys.executable, str(script), url, "--user", "sim", "--password",
-                          "sim"], capture_output=True, text=True, timeout=300)
-    assert run.returncode == 0, run.stdout + run.stderr
-    assert "state: SingleExecution" in run.stdout and "frame base_T_wobj: x " in run.stdout
-    xyz = [float(v) for v in daemon.ask("RESULT,1").split(",")[3:6]]
-    assert f"x {xyz[0]:.3f} y {xyz[1]:.3f} z {xyz[2]:.3f} mm" in run.stdout
-    bad = subprocess.run([sys.executable, str(script), url, "--user", "sim", "--password",
-                          "sim", "--wobj", "7"], capture_output=True, text=True, timeout=60)
-    assert bad.returncode == 1 and "03,no work object 7" in bad.stderr
 
 
 def config_mapping(tmp_path, **changes) -> dict:

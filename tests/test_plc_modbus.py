@@ -93,12 +93,17 @@ def face_port(daemon: DaemonProcess) -> int:
     return int(match.group(1))
 
 
+#: the faces are under test, not the acceptance gates: the default scene's runs with a cached
+#: camera calibration come close to the default 0.3 mm (tests/test_calibration*.py test them)
+LOOSE_GATES = {"accept": {"max_uncertainty_mm": 1.0, "max_uncertainty_deg": 0.5}}
+
+
 @pytest.fixture(scope="module")
 def cell(tmp_path_factory):
     """One simulated cell with the Modbus face, shared in order by the tests below."""
     workdir = tmp_path_factory.mktemp("plc-cell")
-    daemon = DaemonProcess(workdir, "--sim", "--state-dir", str(workdir / "state"),
-                           "--modbus-port", "0").start()
+    path = sim_config(workdir, calibration=LOOSE_GATES, plc={})
+    daemon = DaemonProcess(workdir, "--config", str(path), "--modbus-port", "0").start()
     plc = Plc(face_port(daemon))
     plc.wait(lambda r: r[STATE] == IDLE, timeout=30)
     yield daemon, plc
@@ -358,3 +363,18 @@ def test_the_faces_encoders_high_word_first_and_an_int32_that_does_not_fit():
     for bad in (3e6, -3e6, math.nan, math.inf):
         assert i32(int32_words(bad, 1000.0), 0) == INT32_INVALID
     assert u32(uint32_words(2**32 + 5), 0) == 2**32 - 1
+
+
+def test_a_face_whose_port_is_taken_is_left_out_and_the_command_port_runs_on(tmp_path):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        daemon = DaemonProcess(tmp_path, "--sim", "--state-dir", str(tmp_path / "state"),
+                               "--modbus-port", str(port)).start()
+        try:
+            daemon.wait_status(lambda r: r == "OK,STATUS,IDLE", timeout=30)
+            assert daemon.ask("PING").startswith("OK,PING")
+            assert f"Modbus/TCP face not started on 127.0.0.1:{port}" in daemon.log
+        finally:
+            assert daemon.stop() == 0

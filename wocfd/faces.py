@@ -163,11 +163,12 @@ def load_face(section: str) -> type[Face]:
 
 
 async def start_faces(backend: FaceBackend) -> list[Face]:
-    """Start every face whose section is in the config; on a failure the ones already started
-    are closed again.
+    """Start every face whose section is in the config. A face whose port cannot be bound is
+    logged and left out: the cell runs on with the command port (as it does without its web
+    page), and the PLC sees its connection refused.
 
-    :raises ConfigError: a configured face is not installed or cannot be imported
-    :raises OSError: a face's port cannot be bound
+    :raises ConfigError: a configured face is not installed or cannot be imported (the ones
+        already started are closed again)
     """
     config = backend.config
     started: list[Face] = []
@@ -182,7 +183,13 @@ async def start_faces(backend: FaceBackend) -> list[Face]:
                 raise ConfigError(config.source, section, f"{err} (is its extra installed? "
                                   f"pip install 'wocfd[{SECTIONS[section][0]}]')") from err
             face = cls(backend, settings)
-            await face.start()
+            try:
+                await face.start()
+            except OSError as err:
+                log.error("%s face not started on %s:%d: %s; the command port runs on",
+                          face.title, settings.bind, settings.port, err)
+                await face.close()
+                continue
             started.append(face)
             host, port = face.address
             log.info("%s face on %s:%d", face.title, host, port)
