@@ -4,7 +4,9 @@
 from __future__ import annotations
 
 import asyncio
+import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -231,8 +233,9 @@ def config_mapping(tmp_path, **changes) -> dict:
     }
 
 
-def test_a_cell_without_devices_is_preoperational_and_refuses_to_start(tmp_path):
-    block = {"driver": "sim", "world": "late", "scene": str(tmp_path / "arrives-later.yaml")}
+def test_preoperational_until_the_devices_come_then_operational_and_error_when_lost(tmp_path):
+    scene_file = tmp_path / "arrives-later.yaml"
+    block = {"driver": "sim", "world": "late", "scene": str(scene_file)}
     users = {"mes": hash_password("secret", iterations=1000)}
     mapping = config_mapping(tmp_path, robot=block, camera=dict(block),
                              opcua={"port": 0, "users": users})
@@ -252,6 +255,19 @@ def test_a_cell_without_devices_is_preoperational_and_refuses_to_start(tmp_path)
                     await c.call("StartCalibration", ua.Variant(1, ua.VariantType.UInt16), False)
                 assert err.value.code == ua.StatusCodes.BadResourceUnavailable
                 assert (await c.read("VisionSystem", "Status", "LastError")).startswith("05,")
+                seen = Changes()
+                sub = await client.create_subscription(20, seen)
+                await sub.subscribe_data_change(await c.node(*TOP))
+                scene_file.write_text(Path(default_scene().source).read_text())
+                await c.wait(TOP, lambda s: s.Text == "Operational", timeout=60)
+                assert (await c.read(*AUTO)).Text == "Ready"
+                os.kill(daemon.worker_pid, signal.SIGKILL)   # robot and camera lost
+                await c.wait(TOP, lambda s: s.Text == "Error", timeout=30)
+                assert await c.read(*TOP, "Number") == 3
+                await c.wait(TOP, lambda s: s.Text == "Operational", timeout=60)  # retried
+                await asyncio.sleep(0.2)
+                assert seen.values[:1] == ["Preoperational"]
+                assert "Error" in seen.values and seen.values[-1] == "Operational"
             finally:
                 await client.disconnect()
 
