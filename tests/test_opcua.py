@@ -171,7 +171,7 @@ def test_calibrate_verify_and_abort_through_methods_and_watch_the_states(cell):
             await sub.subscribe_data_change(await c.node(*TOP))
             sub2 = await client.create_subscription(20, auto)
             await sub2.subscribe_data_change(await c.node(*AUTO))
-            job = await c.call("StartCalibration", ua.Variant(1, u16), True)
+            job = await c.call("StartCalibration", ua.Variant(1, u16), False)
             assert job.startswith("20")  # the run id: UTC date, time, verb, work object
             with pytest.raises(ua.UaStatusCodeError) as err:  # one run at a time
                 await c.call("StartVerification", ua.Variant(1, u16))
@@ -201,7 +201,7 @@ def test_calibrate_verify_and_abort_through_methods_and_watch_the_states(cell):
             with pytest.raises(ua.UaStatusCodeError) as err:
                 await c.call("StartCalibration", ua.Variant(7, u16), False)
             assert err.value.code == ua.StatusCodes.BadInvalidArgument
-            await c.call("StartCalibration", ua.Variant(1, u16), True)
+            await c.call("StartCalibration", ua.Variant(1, u16), False)
             await c.wait(("VisionSystem", "Status", "Progress"), lambda p: p > 0)
             await c.call("Abort")
             assert await c.wait(STATE, lambda s: s != "BUSY", timeout=30) == "ERROR"
