@@ -432,7 +432,7 @@ _STATUS_VARIABLES = (
     ("Step", ua.VariantType.String, "the engine's state during a run"),
     ("JobId", ua.VariantType.String, "run id of the running or last run"),
     ("ErrorCode", ua.VariantType.String, "two-digit code of the last run's failure, or empty"),
-    ("NotReady", ua.VariantType.String, "robot, camera or robot+camera, or empty"),
+    ("NotReady", ua.VariantType.String, "robot, camera, disk joined by +, or empty"),
     ("LastError", ua.VariantType.String, "the last refused method call: code,text"),
 )
 

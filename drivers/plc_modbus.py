@@ -94,6 +94,7 @@ class Flag(enum.IntFlag):
     CAMERA_NOT_READY = 1 << 6
     VERIFY_PASS = 1 << 7
     VERIFY_FAIL = 1 << 8
+    DISK_NOT_READY = 1 << 9   # the state directory is full or read-only
 
 
 #: values of STEP: the engine's state during a run
@@ -330,6 +331,8 @@ class ModbusFace(Face):
                 flags |= Flag.ROBOT_NOT_READY
             if "camera" in status.missing:
                 flags |= Flag.CAMERA_NOT_READY
+            if "disk" in status.missing:
+                flags |= Flag.DISK_NOT_READY
         elif status.state != "BUSY":
             flags |= Flag.READY
         image[FLAGS] = int(flags)
