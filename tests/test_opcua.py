@@ -4,7 +4,9 @@
 from __future__ import annotations
 
 import asyncio
+import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -87,11 +89,19 @@ class Changes:
         self.values.append(value.Text if isinstance(value, ua.LocalizedText) else value)
 
 
+#: the faces are under test, not the acceptance gates: the default scene's runs with a cached
+#: camera calibration come close to the default 0.3 mm (tests/test_calibration*.py test them)
+LOOSE_GATES = {"accept": {"max_uncertainty_mm": 1.0, "max_uncertainty_deg": 0.5}}
+
+
 @pytest.fixture(scope="module")
 def cell(tmp_path_factory):
+    """One simulated cell with the OPC UA face (user sim, password sim), shared in order."""
     workdir = tmp_path_factory.mktemp("opcua-cell")
-    daemon = DaemonProcess(workdir, "--sim", "--state-dir", str(workdir / "state"),
-                           "--opcua-port", "0").start()
+    path = workdir / "wocfd.yaml"
+    path.write_text(yaml.safe_dump(config_mapping(
+        workdir, calibration=LOOSE_GATES, opcua={"users": {"sim": hash_password("sim")}})))
+    daemon = DaemonProcess(workdir, "--config", str(path), "--opcua-port", "0").start()
     url = endpoint(daemon)
     yield daemon, url
     assert daemon.stop() == 0
@@ -134,6 +144,20 @@ def test_browse_the_vision_system_and_anonymous_calls_are_refused(cell):
     assert "work object 1 started" not in daemon.log
 
 
+def test_the_example_client_calibrates_and_prints_the_frame(cell):
+    daemon, url = cell
+    script = Path(__file__).resolve().parents[1] / "examples" / "opcua_calibrate.py"
+    run = subprocess.run([sys.executable, str(script), url, "--user", "sim", "--password",
+                          "sim", "--full"], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "state: SingleExecution" in run.stdout and "frame base_T_wobj: x " in run.stdout
+    xyz = [float(v) for v in daemon.ask("RESULT,1").split(",")[3:6]]
+    assert f"x {xyz[0]:.3f} y {xyz[1]:.3f} z {xyz[2]:.3f} mm" in run.stdout
+    bad = subprocess.run([sys.executable, str(script), url, "--user", "sim", "--password",
+                          "sim", "--wobj", "7"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 1 and "03,no work object 7" in bad.stderr
+
+
 def test_calibrate_verify_and_abort_through_methods_and_watch_the_states(cell):
     daemon, url = cell
     wobj = ("VisionSystem", "ResultManagement", "Results", "WorkObject1")
@@ -147,7 +171,7 @@ def test_calibrate_verify_and_abort_through_methods_and_watch_the_states(cell):
             await sub.subscribe_data_change(await c.node(*TOP))
             sub2 = await client.create_subscription(20, auto)
             await sub2.subscribe_data_change(await c.node(*AUTO))
-            job = await c.call("StartCalibration", ua.Variant(1, u16), True)
+            job = await c.call("StartCalibration", ua.Variant(1, u16), False)
             assert job.startswith("20")  # the run id: UTC date, time, verb, work object
             with pytest.raises(ua.UaStatusCodeError) as err:  # one run at a time
                 await c.call("StartVerification", ua.Variant(1, u16))
@@ -177,7 +201,7 @@ def test_calibrate_verify_and_abort_through_methods_and_watch_the_states(cell):
             with pytest.raises(ua.UaStatusCodeError) as err:
                 await c.call("StartCalibration", ua.Variant(7, u16), False)
             assert err.value.code == ua.StatusCodes.BadInvalidArgument
-            await c.call("StartCalibration", ua.Variant(1, u16), True)
+            await c.call("StartCalibration", ua.Variant(1, u16), False)
             await c.wait(("VisionSystem", "Status", "Progress"), lambda p: p > 0)
             await c.call("Abort")
             assert await c.wait(STATE, lambda s: s != "BUSY", timeout=30) == "ERROR"
@@ -196,20 +220,6 @@ def test_calibrate_verify_and_abort_through_methods_and_watch_the_states(cell):
     assert daemon.ask("STATUS") == "OK,STATUS,ERROR,CAL,1,12"
 
 
-def test_the_example_client_calibrates_and_prints_the_frame(cell):
-    daemon, url = cell
-    script = Path(__file__).resolve().parents[1] / "examples" / "opcua_calibrate.py"
-    run = subprocess.run([sys.executable, str(script), url, "--user", "sim", "--password",
-                          "sim"], capture_output=True, text=True, timeout=300)
-    assert run.returncode == 0, run.stdout + run.stderr
-    assert "state: SingleExecution" in run.stdout and "frame base_T_wobj: x " in run.stdout
-    xyz = [float(v) for v in daemon.ask("RESULT,1").split(",")[3:6]]
-    assert f"x {xyz[0]:.3f} y {xyz[1]:.3f} z {xyz[2]:.3f} mm" in run.stdout
-    bad = subprocess.run([sys.executable, str(script), url, "--user", "sim", "--password",
-                          "sim", "--wobj", "7"], capture_output=True, text=True, timeout=60)
-    assert bad.returncode == 1 and "03,no work object 7" in bad.stderr
-
-
 def config_mapping(tmp_path, **changes) -> dict:
     spec = default_scene().work_object_spec(id=1)
     return {
@@ -223,8 +233,9 @@ def config_mapping(tmp_path, **changes) -> dict:
     }
 
 
-def test_a_cell_without_devices_is_preoperational_and_refuses_to_start(tmp_path):
-    block = {"driver": "sim", "world": "late", "scene": str(tmp_path / "arrives-later.yaml")}
+def test_preoperational_until_the_devices_come_then_operational_and_error_when_lost(tmp_path):
+    scene_file = tmp_path / "arrives-later.yaml"
+    block = {"driver": "sim", "world": "late", "scene": str(scene_file)}
     users = {"mes": hash_password("secret", iterations=1000)}
     mapping = config_mapping(tmp_path, robot=block, camera=dict(block),
                              opcua={"port": 0, "users": users})
@@ -244,6 +255,19 @@ def test_a_cell_without_devices_is_preoperational_and_refuses_to_start(tmp_path)
                     await c.call("StartCalibration", ua.Variant(1, ua.VariantType.UInt16), False)
                 assert err.value.code == ua.StatusCodes.BadResourceUnavailable
                 assert (await c.read("VisionSystem", "Status", "LastError")).startswith("05,")
+                seen = Changes()
+                sub = await client.create_subscription(20, seen)
+                await sub.subscribe_data_change(await c.node(*TOP))
+                scene_file.write_text(Path(default_scene().source).read_text())
+                await c.wait(TOP, lambda s: s.Text == "Operational", timeout=60)
+                assert (await c.read(*AUTO)).Text == "Ready"
+                os.kill(daemon.worker_pid, signal.SIGKILL)   # robot and camera lost
+                await c.wait(TOP, lambda s: s.Text == "Error", timeout=30)
+                assert await c.read(*TOP, "Number") == 3
+                await c.wait(TOP, lambda s: s.Text == "Operational", timeout=60)  # retried
+                await asyncio.sleep(0.2)
+                assert seen.values[:1] == ["Preoperational"]
+                assert "Error" in seen.values and seen.values[-1] == "Operational"
             finally:
                 await client.disconnect()
 
