@@ -94,6 +94,7 @@ class Flag(enum.IntFlag):
     CAMERA_NOT_READY = 1 << 6
     VERIFY_PASS = 1 << 7
     VERIFY_FAIL = 1 << 8
+    DISK_NOT_READY = 1 << 9   # the state directory is full or read-only
 
 
 #: values of STEP: the engine's state during a run
@@ -167,7 +168,12 @@ class ModbusFace(Face):
             logging.getLogger("pymodbus").setLevel(logging.WARNING)
         self._server = _Server(devices, address=(self.settings.bind, self.settings.port),
                                allowed=self._allowed)
-        await self._server.serve_forever(background=True)
+        try:
+            await self._server.serve_forever(background=True)
+        except RuntimeError as err:  # pymodbus's word for a port it could not bind
+            await self.close()
+            raise OSError(f"cannot listen on {self.settings.bind}:{self.settings.port} "
+                          f"({err})") from err
         log.info("Modbus/TCP face: unit %d, session %d, register map %d (docs/plc.md)",
                  self.settings.unit, self.session, MAP_VERSION)
 
@@ -325,6 +331,8 @@ class ModbusFace(Face):
                 flags |= Flag.ROBOT_NOT_READY
             if "camera" in status.missing:
                 flags |= Flag.CAMERA_NOT_READY
+            if "disk" in status.missing:
+                flags |= Flag.DISK_NOT_READY
         elif status.state != "BUSY":
             flags |= Flag.READY
         image[FLAGS] = int(flags)

@@ -36,6 +36,7 @@ from .calibration.engine import calibrate
 from .config import Config
 from .errors import CalibrationAborted, CommandError, ErrorCode, WocfdError
 from .logs import setup_logging
+from .plugins import RobotFault
 from .replay import RecordingRobot, replay_inputs
 from .store import Store, camera_identity
 
@@ -46,6 +47,9 @@ RETRY_FIRST_S = 1.0
 RETRY_MAX_S = 30.0
 #: how often connected devices are checked when idle
 HEALTH_PERIOD_S = 2.0
+#: robot faults that only a new connection can clear (protective and emergency stops clear
+#: on the open connection once the operator has released them)
+RECONNECT_FAULTS = (RobotFault.CONNECTION_LOST, RobotFault.PROGRAM_STOPPED)
 
 
 def short(err: BaseException) -> str:
@@ -150,6 +154,7 @@ class DeviceWorker:
         self.stopping = threading.Event()
         self._send_lock = threading.Lock()
         self._reported = None
+        self._reconnect_reason = ""
         self._draw = _drawer()
         #: the live view: a frame was asked for; the last image a run took; frames sent
         self.preview_wanted = threading.Event()
@@ -309,6 +314,17 @@ class DeviceWorker:
             return
         fault = getattr(state, "fault", None)
         text = f"fault: {fault.value}" if fault is not None else ""
+        if fault in RECONNECT_FAULTS:
+            # Nothing will clear these on the open connection: a lost link, a control program
+            # that ended (after an e-stop, a controller restart). Reconnect with back-off; a
+            # connect succeeds once the controller is back and the operator has done their part.
+            self.robot_error = f"{text} ({state.detail})" if state.detail else text
+            if self.robot_error != self._reconnect_reason:  # once, not every 2 s it persists
+                log.error("robot %s: reconnecting", self.robot_error)
+            self._reconnect_reason = self.robot_error
+            close_quietly(robot)
+            return
+        self._reconnect_reason = ""
         if text != self.robot_error:
             (log.warning if text else log.info)("robot %s", text or "fault cleared")
             self.robot_error = text
@@ -422,14 +438,14 @@ class DeviceWorker:
         self.job = None
         if code is ErrorCode.CAMERA_ERROR and self.camera is not None:
             close_quietly(self.camera)  # a camera that failed once is opened afresh
-        finished = getattr(self.robot, "run_finished", None)
-        if finished is not None:  # a robot whose own program moves is told the run ended
-            try:
-                finished(job.wobj, code, message)
-            except Exception as err:  # noqa: BLE001 (the run's outcome still goes out)
-                log.error("telling the robot the run ended: %s", err)
         self.send("finished", {"run_id": job.run_id, "code": code, "message": message,
                                **outcome.get("verify", {})})
+        finished = getattr(self.robot, "run_finished", None)
+        if finished is not None:  # a robot whose own program moves is told the run ended,
+            try:                  # after the daemon (the program may start the next run)
+                finished(job.wobj, code, message)
+            except Exception as err:  # noqa: BLE001 (a plugin bug must not stop the worker)
+                log.error("telling the robot the run ended: %s", err)
 
     def calibrate(self, job: WorkerJob, config: Config, spec, observer) -> dict:
         identity = camera_identity(dict(config.robot), dict(config.camera))

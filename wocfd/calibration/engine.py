@@ -56,6 +56,9 @@ MAX_MISFIT = 0.05
 NEAR_CUSP_PX = 120.0
 MAX_DEPTH_RATIO_Q = 0.3
 FAR_FROM_CENTRE_FRACTION = 0.35
+#: the six +-d moves of step A (axis, sign) in an order whose every step but the first is a
+#: diagonal of d sqrt 2 instead of a 2d reversal (each + before its -, for the prediction)
+JACOBIAN_MOVE_ORDER = ((2, 1.0), (0, 1.0), (1, 1.0), (0, -1.0), (1, -1.0), (2, -1.0))
 #: centring the anchor on a configured target pixel: done within this, at most this many
 #: moves, never further than this fraction of the image diagonal, and a failure beyond
 CENTRE_TOL_PX = 0.5
@@ -97,11 +100,16 @@ CACHED_VTCP_SIGMA_MM = 0.03
 #: the camera check: at most this many moves to centre a cusp, then the cusp may move this
 #: many sigma of the expected scatter, and never less than this (px)
 CAMERA_CHECK_CENTRING_MOVES = 3
-#: the check's turn: a moved line shows as 2 sin(turn/2) times its shift; 45 deg is 0.77x at
-#: half the time of 90 deg
-CAMERA_CHECK_TURN_RAD = math.radians(45.0)
+#: the check's turn: a moved line shows as 2 sin(turn/2) times its shift; 30 deg is 0.52x at
+#: a third of the time of 90 deg (a 0.1 deg / 0.1 mm bump still moves the cusp ~2x the limit)
+CAMERA_CHECK_TURN_RAD = math.radians(30.0)
 CAMERA_CHECK_SIGMAS = 4.0
 CAMERA_CHECK_MIN_PX = 0.4
+CAMERA_CHECK_NOISE_SIGMAS = 2.0
+#: the gate of a point's later images, relative to the first's
+LATER_GATE_SLACK = 1.5
+#: each step of a widening search multiplies the gate by this
+SEARCH_WIDENING = 1.6
 #: a region of interest reaches this far (px) past the identity gate, so that a vertex at its
 #: edge still has the first ~30 px of each leg inside it
 ROI_LEG_MARGIN_PX = 60.0
@@ -197,7 +205,8 @@ class CameraModel:
 @dataclass(frozen=True, eq=False)
 class CameraCheck:
     """CAMERA_CHECK: how far a centred cusp moved in a turn about the cached line of sight,
-    the limit the model's own uncertainty allows, and the line's shift that implies (mm)."""
+    the limit the model's own uncertainty allows, and the line's shift (mm) that the move
+    implies beyond the check's own noise."""
 
     shift_px: float
     limit_px: float
@@ -249,6 +258,19 @@ class AmbiguousPoint(CalibrationError):
         super().__init__(step, f"{point} ambiguous: a second cusp {rival_mm:.0f} mm away fits too")
 
 
+class GateRefusal(CalibrationError):
+    """A result that missed ``calibration.accept``; ``result`` is what was refused (for the
+    benchmark and the log; it is never stored)."""
+
+    def __init__(self, step: str, reason: str, result: CalibrationResult):
+        super().__init__(step, reason)
+        self.result = result
+
+
+class _NothingNear(CalibrationError):
+    """No cusp within the gate, or every one rejected only for being outside it."""
+
+
 def offset_weights(offsets) -> np.ndarray:
     """Images far from the target pixel fit the local model less well: weigh them down."""
     return np.array([1.0 / math.hypot(WEIGHT_PIXEL_SIGMA_PX,
@@ -279,6 +301,7 @@ class ImprovedRun(RunBase):
         self.first_image: np.ndarray | None = None    # the anchor's first image
         self.camera_moved_action = "recalibrate"      # or "fail" (VERIFY)
         self.camera_check: CameraCheck | None = None  # the cached model's check
+        self.start_pose: np.ndarray | None = None     # where a cached run started
 
     def _start(self) -> tuple[CalEvent, str]:
         if self.cached is None:
@@ -289,7 +312,7 @@ class ImprovedRun(RunBase):
         return {CalState.CAMERA_ORIENTATION: self._step_orientation,
                 CalState.VIRTUAL_TCP: self._step_virtual_tcp,
                 CalState.SECOND_VIEW: self._step_second_view,
-                CalState.CAMERA_CHECK: self._step_cached_camera,
+                CalState.CAMERA_CHECK: self._step_camera_check,
                 CalState.POINTS: self._step_points,
                 CalState.FRAME: self._step_frame}
 
@@ -306,10 +329,8 @@ class ImprovedRun(RunBase):
         tilt = math.degrees(geometry.rotation_angle(self.second.flange_T_view2[:3, :3]))
         return f"view 2 tilted {tilt:.0f} deg"
 
-    def _step_cached_camera(self) -> str | None:
-        self.model = self.use_cached_camera()
-        self.camera_check = self.check_camera()
-        c = self.camera_check
+    def _step_camera_check(self) -> str | None:
+        c = self.camera_check = self.check_camera()
         summary = (f"cached camera model: the centred cusp moved {c.shift_px:.2f} px in a "
                    f"{math.degrees(c.turn_rad):.0f} deg turn about the line of sight (limit "
                    f"{c.limit_px:.2f} px)")
@@ -318,13 +339,23 @@ class ImprovedRun(RunBase):
         if self.camera_moved_action == "fail":
             raise self.fail("camera moved since its calibration; run CAL,n,FULL (" + summary + ")")
         log.warning("camera moved since its calibration (%s): running the camera steps", summary)
+        # from where the run started (the search pose): the camera steps' moves are planned
+        # for a cusp in view there, not for wherever the last point left the robot
+        self.move_to(self.start_pose, "back to the start for the camera steps")
         self.model = None
+        self.points = None
         self.machine.fire(CalEvent.CAMERA_MOVED, summary)
         return None
 
-    def _step_points(self) -> str:
+    def _step_points(self) -> str | None:
+        if self.model is None:                   # a cached camera calibration, not checked yet
+            self.model = self.use_cached_camera()
         self.points = self.measure_points()
-        return f"{len(self.points.points)} points measured"
+        summary = f"{len(self.points.points)} points measured"
+        if self.second is None and self.camera_check is None:
+            self.machine.fire(CalEvent.CHECK_CAMERA, summary)
+            return None
+        return summary
 
     def _step_frame(self) -> str:
         self.result = self.fit_frame()
@@ -375,6 +406,8 @@ class ImprovedRun(RunBase):
             causes.append(f"the anchor is {off:.0f} px from the image centre, where lens "
                           "distortion and perspective bend the motion (teach a search_pose that "
                           "shows a cusp near the centre, or set target_px)")
+        causes.append("very noisy images or a robot that repeats worse than about 0.2 mm "
+                      f"(the {self.params.orientation_step_mm:.0f} mm moves are then too short)")
         causes.append("strong lens distortion (k1 of 0.15 or more)")
         causes.append("a feature that moves, or a mirrored image")
         return "; ".join(causes)
@@ -419,15 +452,15 @@ class ImprovedRun(RunBase):
         """Central differences of +-d flange translations along base x, y, z around ``p0``."""
         d = self.params.orientation_step_mm
         u_plus, u_minus = np.zeros((3, 2)), np.zeros((3, 2))
-        for k in range(3):
-            for sign, store in ((1.0, u_plus), (-1.0, u_minus)):
-                target = p0.copy()
-                target[:3, 3] += sign * d * np.eye(3)[k]
-                self.move_to(target, "a camera-orientation move")
-                # +d: the shift is unknown yet; -d: the mirror image of +d.
-                predicted = u0 if sign > 0 else 2.0 * u0 - u_plus[k]
-                store[k] = self.look("the anchor feature", predicted=predicted,
-                                     gate_px=self.probe_gate())
+        for k, sign in JACOBIAN_MOVE_ORDER:
+            store = u_plus if sign > 0 else u_minus
+            target = p0.copy()
+            target[:3, 3] += sign * d * np.eye(3)[k]
+            self.move_to(target, "a camera-orientation move")
+            # +d: the shift is unknown yet; -d: the mirror image of +d.
+            predicted = u0 if sign > 0 else 2.0 * u0 - u_plus[k]
+            store[k] = self.look("the anchor feature", predicted=predicted,
+                                 gate_px=self.probe_gate())
         return steps.central_difference_jacobian(d, np.eye(3), u0, u_plus, u_minus)
 
     def _centre_anchor(self, p0: np.ndarray, u0: np.ndarray, jac: np.ndarray,
@@ -480,7 +513,9 @@ class ImprovedRun(RunBase):
         # error (small offsets, where the local model is exact).
         view1_R = o.view1_pose[:3, :3].copy()
         gate = servo_gate_px(o.scale_px_per_mm, p.feature_gate_mm)
-        for angle in (p.vtcp_rotation_rad, 0.0):
+        # (Not back to view 1 afterwards: step C goes to view 2 from the turned pose, which
+        # saves a 90 deg move; the first image already is the anchor at view 1.)
+        for angle in (p.vtcp_rotation_rad,):
             r = view1_R @ geometry.axis_angle_to_matrix(axis, angle)
             target = geometry.make_transform(r, anchor - r @ vtcp)
             self.move_to(target, "a virtual-TCP turn")
@@ -523,9 +558,14 @@ class ImprovedRun(RunBase):
         self.model = CameraModel(o.target_px, o.scale_px_per_mm, o.flange_R_camera, o.camera,
                                  b.flange_p_vtcp, b.view1_base_R_flange, np.eye(4), o.depth_mm)
         self._choose_second_view()
-        start = self.pose.copy()
-        target = self._move_in_view(lambda: start @ self.model.flange_T_view2, 2,
-                                    "the second view")
+        try:
+            target = self.model.pose_for(b.base_p_anchor, 2)
+            self.move_to(target, "the second view")
+        except UnreachableError as err:
+            log.info("view 2 out of reach from the turned pose (%s); going through view 1", err)
+            self.move_to(self.model.pose_for(b.base_p_anchor, 1), "back to view 1")
+            target = self._move_in_view(lambda: self.model.pose_for(b.base_p_anchor, 2), 2,
+                                        "the second view")
         gate = SECOND_VIEW_GATE_FACTOR * servo_gate_px(o.scale_px_per_mm, p.feature_gate_mm)
         predicted = o.target_px + self._model_offset(o.camera, target, b.flange_p_vtcp,
                                                      b.base_p_anchor)
@@ -624,6 +664,7 @@ class ImprovedRun(RunBase):
             self.current_pose()
             view1_R = (self.pose[:3, :3].copy() if cal.view1_base_R_flange is None else
                        np.asarray(cal.view1_base_R_flange, dtype=float))
+        self.start_pose = self.pose.copy()
         self.model = CameraModel(np.asarray(cal.target_px, dtype=float), scale, flange_R_camera,
                                  cam, np.asarray(cal.flange_p_vtcp, dtype=float), view1_R,
                                  np.eye(4), depth_mm)
@@ -634,13 +675,15 @@ class ImprovedRun(RunBase):
         return self.model
 
     def check_camera(self) -> CameraCheck:
-        """Does the cached model still predict what the camera sees? Centre any cusp on the
-        target pixel, turn about the line of sight through the virtual TCP: a point on the
-        line of sight stays on it at any depth, so the cusp stays on the target pixel unless
-        the line has moved in the flange (a bumped camera; a roll about the line itself, or a
-        shift along it, moves nothing that matters)."""
+        """Does the cached model still predict what the camera sees? With the last point (or
+        any cusp) centred on the target pixel, turn about the line of sight through the virtual
+        TCP: a point on the line of sight stays on it at any depth, so the cusp stays on the
+        target pixel unless the line has moved in the flange (a bumped camera; a roll about the
+        line itself, or a shift along it, moves nothing that matters). Done after the points,
+        where the robot already is: one move."""
         m, p = self.model, self.params
-        e = self.look("a cusp for the camera check") - m.target_px
+        e = self.look("a cusp for the camera check", predicted=m.target_px,
+                      gate_px=servo_gate_px(m.scale_px_per_mm, p.feature_gate_mm)) - m.target_px
         for _ in range(CAMERA_CHECK_CENTRING_MOVES):
             if np.linalg.norm(e) < p.servo_tolerance_px:
                 break
@@ -678,7 +721,10 @@ class ImprovedRun(RunBase):
         here = geometry.make_transform(self.pose[:3, :3])
         self.view = min((1, 2), key=lambda v: geometry.rotation_between(
             here, geometry.make_transform(self.model.view_R(v))))
-        return CameraCheck(shift, limit, abs(turn), shift / lever)
+        noise = math.hypot(math.sqrt(2.0) * sigma_px, lever * lateral)
+        # what two sigma of noise do not explain counts as a real shift of the line
+        beyond = math.sqrt(max(0.0, shift ** 2 - (CAMERA_CHECK_NOISE_SIGMAS * noise) ** 2))
+        return CameraCheck(shift, limit, abs(turn), beyond / lever)
 
     # --- D --------------------------------------------------------------------------------
     def _tracks(self) -> list[_PointTrack]:
@@ -743,9 +789,14 @@ class ImprovedRun(RunBase):
         p, m = self.params, self.model
         estimate = self._predict_point(track, done)
         predicted = estimate.copy()
-        radius = identity.prediction_radius_mm(
-            track.point.nominal_mm, [t.point.nominal_mm for t in done], p.nominal_error_mm,
-            p.nominal_error_rad, p.nominal_tilt_rad)
+        done_cad = [t.point.nominal_mm for t in done]
+        radius = identity.prediction_radius_mm(track.point.nominal_mm, done_cad,
+                                               p.nominal_error_mm, p.nominal_error_rad,
+                                               p.nominal_tilt_rad)
+        # when nothing is within the gate, the search widens to the capture range
+        capture = max(radius, identity.prediction_radius_mm(track.point.nominal_mm, done_cad,
+                                                            p.capture_mm, p.capture_rad,
+                                                            p.nominal_tilt_rad))
         good = {1: False, 2: False}
         # A robot that repeats worse than the tolerance could never meet it: stop at a few
         # sigma of what the images show (the least squares, not the stop, gives the point).
@@ -754,13 +805,21 @@ class ImprovedRun(RunBase):
             if np.linalg.norm(obs.offset_px) < tolerance:
                 good[view] = True
         gate = servo_gate_px(m.scale_px_per_mm, p.feature_gate_mm)
+        if not track.observations and not done and self.second is None:
+            # A cached camera's first point is often in view where the robot starts (the
+            # search pose): look before moving, which saves the first move.
+            estimate, radius = self._look_from_here(track, estimate, predicted, radius, capture,
+                                                    gate, good, tolerance)
         moves = 0
         while not (good[1] and good[2]):
             view = self.view if not good[self.view] else 3 - self.view
             target = self.model.pose_for(estimate, view)
             if moves >= 2 * p.max_servo_moves:
                 raise self.fail(f"point {track.point.name} did not converge in {moves} moves")
-            if moves and np.linalg.norm(target[:3, 3] - self.pose[:3, 3]) > p.max_correction_mm \
+            # a cusp found by widening the search passed the identity checks: its correction
+            # may be as large as the search was wide
+            limit = max(p.max_correction_mm, radius)
+            if moves and np.linalg.norm(target[:3, 3] - self.pose[:3, 3]) > limit \
                     and view == self.view:
                 correction_mm = np.linalg.norm(target[:3, 3] - self.pose[:3, 3])
                 raise self.fail(f"a correction of {correction_mm:.1f} "
@@ -770,8 +829,9 @@ class ImprovedRun(RunBase):
             moves += 1
             self.view = view
             self.stats.servo_iterations += 1
-            e = self._look_point(track, done, view, estimate, predicted,
-                                 max(radius, gate / m.scale_px_per_mm))
+            e, radius = self._look_point(track, done, view, estimate, predicted,
+                                         max(radius, gate / m.scale_px_per_mm),
+                                         capture if not track.observations else None)
             track.observations.append(steps.Observation(self.pose.copy(), e))
             track.views.append(view)
             if np.linalg.norm(e) < tolerance:
@@ -783,10 +843,32 @@ class ImprovedRun(RunBase):
                 weights=offset_weights([o.offset_px for o in track.observations]), prior=prior)
         track.estimate = estimate
 
+    def _look_from_here(self, track, estimate, predicted, radius, capture, gate, good,
+                        tolerance):
+        m = self.model
+        view = next((v for v in (1, 2) if geometry.rotation_between(
+            self.pose, geometry.make_transform(m.view_R(v))) < VIEW_MATCH_RAD), 0)
+        try:
+            e, radius = self._look_point(track, [], view, estimate, predicted,
+                                         max(radius, gate / m.scale_px_per_mm), capture)
+        except CalibrationError as err:
+            log.info("point %s not measured from the start pose (%s)", track.point.name,
+                     err.reason)
+            return estimate, radius
+        # It steers the first move only: far from the target pixel the affine model is too
+        # rough for the point's least squares (and for the noise estimate).
+        estimate, _ = steps.triangulate([steps.Observation(self.pose.copy(), e)],
+                                        m.flange_p_vtcp, m.camera,
+                                        prior=(estimate, POINT_PRIOR_SIGMA_MM))
+        return estimate, radius
+
     def _look_point(self, track: _PointTrack, done: list[_PointTrack], view: int,
-                    estimate: np.ndarray, predicted: np.ndarray, radius_mm: float) -> np.ndarray:
+                    estimate: np.ndarray, predicted: np.ndarray, radius_mm: float,
+                    capture_mm: float | None):
         """Grab a frame, detect every cusp that could be the point, keep the one that is (see
-        wocfd.calibration.identity); its offset from the target pixel (px).
+        wocfd.calibration.identity); its offset from the target pixel (px) and the gate (mm)
+        it was found in. With ``capture_mm``, a frame with nothing within the gate is searched
+        again, in widening steps up to the capture range (the identity checks still apply).
 
         :raises AmbiguousPoint: when more than one cusp fits
         :raises CalibrationError: when none does, naming why the nearest does not"""
@@ -795,20 +877,31 @@ class ImprovedRun(RunBase):
         w1 = time.perf_counter()
         chosen = None
         try:
-            half = radius_mm * m.scale_px_per_mm + ROI_LEG_MARGIN_PX
-            u, v = m.target_px
-            roi = (int(math.floor(u - half)), int(math.floor(v - half)),
-                   int(2 * half) + 1, int(2 * half) + 1)
-            found = self.detect(frame.image, roi)
-            chosen, offset = self._choose(track, done, view, found, estimate, predicted,
-                                          radius_mm)
+            while True:
+                half = radius_mm * m.scale_px_per_mm + ROI_LEG_MARGIN_PX
+                u, v = m.target_px
+                roi = (int(math.floor(u - half)), int(math.floor(v - half)),
+                       int(2 * half) + 1, int(2 * half) + 1)
+                found = self.detect(frame.image, roi)
+                try:
+                    chosen, offset = self._choose(track, done, view, found, estimate, predicted,
+                                                  radius_mm)
+                    break
+                except _NothingNear:
+                    if capture_mm is None or radius_mm >= capture_mm:
+                        raise
+                    radius_mm = min(capture_mm, SEARCH_WIDENING * radius_mm)
+                    log.info("nothing fits point %s near its prediction; searching %.0f mm "
+                             "around it", track.point.name, radius_mm)
         finally:
             self.stats.vision_time_s += time.perf_counter() - w1
             self.stats.images += 1
             self._notify("on_image", frame.image, frame.stamp, chosen,
                          f"point {track.point.name}")
-        track.appearance.setdefault(view, Appearance.of(chosen))
-        return offset
+        seen, ref = Appearance.of(chosen), track.appearance.get(view)
+        if ref is None or seen.min_leg_px > ref.min_leg_px:      # keep the best-measured look
+            track.appearance[view] = seen
+        return offset, radius_mm
 
     def _choose(self, track: _PointTrack, done: list[_PointTrack], view: int, found,
                 estimate: np.ndarray, predicted: np.ndarray, radius_mm: float):
@@ -825,9 +918,12 @@ class ImprovedRun(RunBase):
                                      prior=None if both else (estimate, POINT_PRIOR_SIGMA_MM))
             why = []
             d_pred = float(np.linalg.norm(x - predicted))
-            if d_pred > radius_mm:
+            # once a cusp was taken, its rays decide; the gate only keeps far cusps out (a
+            # single view's depth is the prediction's, so its distance may still grow a little)
+            gate = radius_mm * (LATER_GATE_SLACK if track.observations else 1.0)
+            if d_pred > gate:
                 why.append(f"{d_pred:.1f} mm from where {name} is predicted (gate "
-                           f"{radius_mm:.1f} mm)")
+                           f"{gate:.1f} mm)")
             if track.observations:
                 j = steps.point_jacobian(self.pose[:3, :3], m.camera)
                 ray = float(np.linalg.norm(
@@ -836,9 +932,10 @@ class ImprovedRun(RunBase):
                     identity.RAY_FIT_FRACTION * float(np.linalg.norm(e))
                 if ray > limit:
                     why.append(f"off the rays of {name}'s earlier images by {ray:.1f} px")
-            slack = identity.TWO_VIEW_DISTANCE_SLACK_MM if both else \
-                identity.SINGLE_VIEW_DISTANCE_SLACK_MM + \
-                identity.SINGLE_VIEW_DISTANCE_FRACTION * radius_mm
+            slack = (identity.TWO_VIEW_DISTANCE_SLACK_MM if both else
+                     identity.SINGLE_VIEW_DISTANCE_SLACK_MM +
+                     identity.SINGLE_VIEW_DISTANCE_FRACTION * radius_mm) + \
+                identity.DISTANCE_NOISE_FACTOR * noise / m.scale_px_per_mm
             misfit, other = identity.distance_misfit_mm(x, track.point.nominal_mm, measured)
             if misfit > slack:
                 why.append(f"its distance to {other} is {misfit:.1f} mm off the part's (either "
@@ -855,11 +952,15 @@ class ImprovedRun(RunBase):
                                  float(np.linalg.norm(fits[1][2] - fits[0][2])))
         if not fits:
             if not rejected:
-                raise self.fail(f"feature lost while looking for point {name}: no cusp within "
-                                f"{radius_mm:.0f} mm of where it is predicted")
+                raise _NothingNear(self.machine.state.value,
+                                   f"feature lost while looking for point {name} in view {view}: "
+                                   f"no cusp within {radius_mm:.0f} mm of where it is predicted")
             det, e, x, why = min(rejected, key=lambda c: float(np.linalg.norm(c[2] - predicted)))
-            raise self.fail(f"no cusp fits point {name}: the nearest of {len(found)} is "
-                            + "; ".join(why))
+            message = f"no cusp fits point {name}: the nearest of {len(found)} is " + "; ".join(why)
+            if all(len(ws) == 1 and ws[0].endswith(" mm)") and "(gate " in ws[0]
+                   for _, _, _, ws in rejected):
+                raise _NothingNear(self.machine.state.value, message)
+            raise self.fail(message)
         det, e, _, _ = fits[0]
         return det, e
 
@@ -896,7 +997,6 @@ class ImprovedRun(RunBase):
             nominal, measured, [inflation * c for c in covs], three, samples=UNCERTAINTY_SAMPLES,
             shared=[g for _, g in infos], shared_covariance=vtcp_cov)
         residual_mm = float(np.sqrt(np.mean(res ** 2))) if not three else 0.0
-        self._check_gates(unc_mm, unc_rad, residual_mm, len(points))
         cal = CameraCalibration(
             flange_R_camera=m.flange_R_camera, scale_px_per_mm=m.scale_px_per_mm,
             flange_p_vtcp=m.flange_p_vtcp, flange_T_view2=m.flange_T_view2,
@@ -910,13 +1010,15 @@ class ImprovedRun(RunBase):
                    "consistency_statistic": consistency.statistic,
                    "consistency_threshold": consistency.threshold,
                    "distance_misfit_mm": consistency.misfit_mm, "inflation": inflation}
-        return CalibrationResult(
+        result = CalibrationResult(
             work_object=self.wobj.name, base_T_wobj=frame,
             points_mm={t.point.name: t.estimate for t in points},
             residuals_mm={t.point.name: float(r) for t, r in zip(points, res)},
             residual_mm=residual_mm, uncertainty_mm=unc_mm, uncertainty_rad=unc_rad,
             stats=self.stats, camera_calibration=cal, evidence=evidence,
             camera_steps_run=self.second is not None)
+        self._check_gates(result)
+        return result
 
     def _noise_so_far(self, done: list[_PointTrack]) -> float:
         """The per-image noise (px) the images so far show, at least the configured prior."""
@@ -974,8 +1076,11 @@ class ImprovedRun(RunBase):
                 f"{c.threshold:.1f} at significance {self.params.consistency_significance:g}, "
                 f"floor {self.params.consistency_floor_mm:.2f} mm); {who}")
 
-    def _check_gates(self, unc_mm: float, unc_rad: float, residual_mm: float, n: int) -> None:
+    def _check_gates(self, result: CalibrationResult) -> None:
         gates = self.params.accept
+        unc_mm, unc_rad, residual_mm = result.uncertainty_mm, result.uncertainty_rad, \
+            result.residual_mm
+        n = len(result.points_mm)
         missed = []
         if unc_mm > gates.max_uncertainty_mm:
             missed.append(f"uncertainty {unc_mm:.3f} mm > {gates.max_uncertainty_mm:.3f} mm "
@@ -988,8 +1093,9 @@ class ImprovedRun(RunBase):
             missed.append(f"residual {residual_mm:.3f} mm > {gates.max_residual_mm:.3f} mm "
                           "(accept.max_residual_mm)")
         if missed:
-            raise self.fail("the result misses the acceptance gates: " + "; ".join(missed) +
-                            "; the stored result is kept")
+            raise GateRefusal(self.machine.state.value,
+                              "the result misses the acceptance gates: " + "; ".join(missed) +
+                              "; the stored result is kept", result)
 
 
 def unit_weights(observations) -> np.ndarray:
