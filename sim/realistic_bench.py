@@ -2,8 +2,8 @@
 ``realistic_scene(seed)`` worlds, scored against the hidden truth.
 
 Each scene is calibrated twice in one world: run 1 from scratch, then (after the camera mount
-drifted, :meth:`SimWorld.next_run`) run 2 with run 1's cached camera calibration, as a cell
-recalibrating a new part would. A run is one of
+drifted, :meth:`SimWorld.next_run`) run 2 from the start pose as its search pose, with run 1's
+cached camera calibration, as a cell recalibrating a new part would. A run is one of
 
 - *calibrated*: a result, and the tool commanded through it lands within ``WRONG_MM`` of where
   it lands through the true frame, at every designated point and grid point;
@@ -65,13 +65,16 @@ def run_scene(seed: int, method: str = "improved",
     out, cached = [], None
     try:
         for run in RUNS:
+            spec = scene.work_object_spec()
             if run != RUNS[0]:
                 world.next_run()
+                # a cell program starts every calibration from its search pose, not from
+                # wherever the last run stopped
+                spec = dataclasses.replace(spec, search_pose=np.array(scene.robot.start))
             row = {"seed": seed, "method": method, "run": run}
             cpu = _VisionCpu(seams)
             try:
-                result = calibrate(robot, camera, scene.work_object_spec(), params,
-                                   camera_calibration=cached)
+                result = calibrate(robot, camera, spec, params, camera_calibration=cached)
             except CalibrationError as err:
                 row.update(outcome="refused", reason=str(err), code=err.code)
                 out.append(row)
