@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,23 +24,16 @@ SCENE = str(resources.files("wocfd.sim").joinpath("scenes/paper-table2.yaml"))
 COMMAND_PORT, PROGRAM_PORT, STREAM_PORT = 15020, 15021, 18090
 
 
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "program-sim-cell.yaml"
+
+
 def write_config(tmp_path, move_timeout_s=60.0):
-    config = {
-        "robot": {"driver": "program", "port": PROGRAM_PORT, "move_timeout_s": move_timeout_s},
-        "camera": {"driver": "stream", "url": f"http://127.0.0.1:{STREAM_PORT}/stream.mjpg",
-                   "latency_s": 0.2},
-        "work_objects": [{
-            "id": 1, "name": "paper-table2",
-            "nominal": {"xyz": [492.0, 70.0, 90.0], "rpy_deg": [180.0, 0.0, -36.0]},
-            "points": {"origin": [0.0, 0.0, 0.0], "x_axis": [136.0, 0.0, 0.0],
-                       "xy_plane": [191.688, 133.256, 0.0]},
-            "standoff_mm": 250.0}],
-        "safety": {"envelope_min_mm": [100.0, -450.0, 100.0],
-                   "envelope_max_mm": [850.0, 450.0, 750.0]},
-        "server": {"bind": "127.0.0.1", "port": COMMAND_PORT},
-        "state_dir": str(tmp_path / "state"),
-        "log_level": "info",
-    }
+    """examples/program-sim-cell.yaml on this test's ports and state directory."""
+    config = yaml.safe_load(EXAMPLE.read_text())
+    config["robot"].update(port=PROGRAM_PORT, move_timeout_s=move_timeout_s)
+    config["camera"]["url"] = f"http://127.0.0.1:{STREAM_PORT}/stream.mjpg"
+    config["server"]["port"] = COMMAND_PORT
+    config["state_dir"] = str(tmp_path / "state")
     path = tmp_path / "program-cell.yaml"
     path.write_text(yaml.safe_dump(config))
     return path
@@ -58,7 +52,7 @@ class Cell:
              *program_args],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         assert "camera stream" in self.program.stdout.readline()
-        self._log = open(self.log_path, "wb")
+        self._log = open(self.log_path, "wb")  # noqa: SIM115 (closed when the cell stops)
         self.daemon = subprocess.Popen(
             [sys.executable, "-m", "wocfd", "serve", "--config",
              str(write_config(tmp_path, move_timeout_s))],
@@ -142,7 +136,6 @@ def test_whole_calibrations_moved_by_the_robot_program_in_each_convention(cell, 
     assert len(frames) == len(CONVENTIONS)
     ref_mm, ref_rad = reference
     for outcome, frame_line in zip(outcomes, frames):
-        conv = outcome["convention"]
         assert outcome["ok"], (outcome, c.log[-3000:])
         assert outcome["moves"] >= 10
         # JPEG stream images and another noise draw than in-process: docs/benchmarks.md
@@ -154,6 +147,8 @@ def test_whole_calibrations_moved_by_the_robot_program_in_each_convention(cell, 
     moves = [line for line in lines if line.startswith("program < (1,")]
     assert moves, "the UR program got its MOVEs as tuples"
     assert any(line.startswith("program < MOVE,") for line in lines)
+    # the paper-table2 45 deg second view is out of the 7A6's reach: refused, another one taken
+    assert any(line.startswith("program > REFUSE,") for line in lines)
     # the last frame the program read is the daemon's stored result
     result = [float(v) for v in c.ask("RESULT,1").split(",")[3:6]]
     assert np.allclose(outcomes[-1]["frame"][:3], result, atol=2e-3)

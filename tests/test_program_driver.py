@@ -166,7 +166,7 @@ def test_ur_programs_get_tuples_in_metres(robot, program):
 def _try(fn, *args):
     try:
         fn(*args)
-    except Exception as err:  # handed back to the test thread
+    except Exception as err:  # noqa: BLE001 (handed back to the test thread)
         return err
     return None
 
@@ -266,3 +266,47 @@ def test_options_are_checked():
         ProgramRobot(hold_s=0.6)
     with pytest.raises(ValueError, match="terminator"):
         ProgramRobot(terminator="NUL")
+
+
+@pytest.mark.parametrize("convention", list(Convention))
+def test_the_longest_move_line_fits_79_characters(convention):
+    from wocfd.conventions import format_pose, format_speed
+    from wocfd.drivers.program import _Move
+    from wocfd.safety import MotionSpeed
+
+    worst = geometry.make_transform(geometry.axis_angle_to_matrix([-1, -2, -3], 2.0),
+                                    [-9999.999, -9999.999, -9999.999])
+    fields = format_speed(convention, MotionSpeed(999.0, math.radians(999.0))) + \
+        format_pose(convention, worst)
+    line = ProgramRobot._format_move(convention, _Move(9, fields, worst))
+    assert len(line) <= 79, line
+
+
+def test_refuse_is_an_unreachable_target_and_keeps_the_link(robot):
+    from wocfd.errors import UnreachableError
+
+    p = Program(robot.address, "KUKA")
+    assert p.ask("HELLO,KUKA") == "OK,HELLO,KUKA"
+    p.next()
+    target = START.copy()
+    target[0, 3] += 50.0
+    result = {}
+    mover = threading.Thread(target=lambda: result.setdefault(
+        "error", _try(robot.move_linear, target)))
+    mover.start()
+    reply = p.next()
+    while not reply.startswith("MOVE"):
+        reply = p.next()
+    number = reply.split(",")[1]
+    p.done = int(number)                                           # echoed from now on
+    # not run: the flange is where it was
+    assert p.ask(",".join(["REFUSE", number, *format_pose(Convention.KUKA, p.pose)])) == "WAIT"
+    mover.join(5.0)
+    assert isinstance(result["error"], UnreachableError)
+    asking = threading.Thread(target=p.next)                       # the program goes on
+    asking.start()
+    assert np.allclose(robot.flange_pose(), START, atol=1e-3)      # still connected, fresh
+    asking.join(5.0)
+    assert p.ask(",".join(["REFUSE", number, *format_pose(Convention.KUKA, p.pose)])) \
+        == "ER,REFUSE,03,no MOVE to refuse"
+    p.close()

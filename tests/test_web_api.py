@@ -14,6 +14,7 @@ from daemonproc import DaemonProcess
 from prometheus_client.parser import text_string_to_metric_families
 from web_helpers import Http
 
+from wocfd.calibration.machine import TRANSITIONS
 from wocfd.config import parse_config
 from wocfd.errors import ConfigError
 
@@ -58,8 +59,8 @@ def test_status_is_the_command_ports_status(cell):
     diagram = web.get("/api/v1/machine")
     ids = {n["id"] for n in diagram["nodes"]}
     assert {"IDLE", "POINTS", "DONE", "FAILED", "ABORTED"} <= ids
-    assert {"from": "IDLE", "to": "POINTS", "event": "START_WITH_CAMERA", "side": False} in \
-        diagram["edges"]
+    assert {(e["from"], e["event"], e["to"]) for e in diagram["edges"]} == \
+        {(a.value, event.value, b.value) for (a, event), b in TRANSITIONS.items()}
 
 
 def test_work_objects_give_the_command_ports_numbers(calibrated):
@@ -268,7 +269,8 @@ def test_a_read_only_page_behind_the_allowlist(tmp_path):
 
 def test_actions_on_a_public_address_need_a_token():
     base = {"robot": {"driver": "sim"}, "camera": {"driver": "sim"},
-            "work_objects": [{"id": 1, "name": "p", "nominal": {"xyz": [0, 0, 0], "rpy_deg": [0, 0, 0]},
+            "work_objects": [{"id": 1, "name": "p",
+                              "nominal": {"xyz": [0, 0, 0], "rpy_deg": [0, 0, 0]},
                               "points": {"origin": {"name": "o", "xyz": [0, 0, 0]},
                                          "x_axis": {"name": "x", "xyz": [1, 0, 0]},
                                          "xy_plane": {"name": "y", "xyz": [0, 1, 0]}}}]}

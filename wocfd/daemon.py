@@ -17,6 +17,7 @@ import os
 import signal
 import socket
 import subprocess
+import threading
 import time
 from collections.abc import Collection
 from dataclasses import dataclass
@@ -101,6 +102,7 @@ class WorkerProcess:
         self.conn: Connection | None = None
         self.exited: asyncio.Future | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._reaping = False
 
     @property
     def alive(self) -> bool:
@@ -118,7 +120,7 @@ class WorkerProcess:
         self.conn = Connection(ours.detach())
         self.exited = self._loop.create_future()
         self.conn.send(("init", {"config": self.config, "log_level": self.log_level}))
-        self._loop.add_reader(self.conn.fileno(), self._readable)
+        threading.Thread(target=self._read, name="from-worker", daemon=True).start()
         log.info("device worker started (pid %d)", self.proc.pid)
 
     def send(self, kind: str, body) -> bool:
@@ -127,25 +129,40 @@ class WorkerProcess:
         try:
             self.conn.send((kind, body))
             return True
-        except OSError:
-            self._lost()
+        except OSError:  # the worker is gone: wake the reader, which closes the connection
+            try:
+                with socket.socket(fileno=os.dup(self.conn.fileno())) as sock:
+                    sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
             return False
 
-    def _readable(self) -> None:
+    def _read(self) -> None:
+        """The worker's messages, read in a thread and handed to the event loop in order. A
+        large message (a live-view frame) can arrive in pieces; a blocking read of it on the
+        event loop would hold up every STATUS meanwhile (docs/benchmarks.md, "Web page")."""
         try:
-            while self.conn.poll():
-                kind, body = self.conn.recv()
-                try:
-                    self.on_message(kind, body)
-                except Exception:  # a bug here must not cut the daemon off from its worker
-                    log.exception("handling %r from the device worker", kind)
+            while True:
+                message = self.conn.recv()
+                self._loop.call_soon_threadsafe(self._handle, *message)
         except (EOFError, OSError):
-            self._lost()
+            pass
+        finally:
+            self.conn.close()  # only this thread closes it
+            try:
+                self._loop.call_soon_threadsafe(self._lost)
+            except RuntimeError:  # the event loop is already closed
+                pass
+
+    def _handle(self, kind: str, body) -> None:
+        try:
+            self.on_message(kind, body)
+        except Exception:  # a bug here must not cut the daemon off from its worker
+            log.exception("handling %r from the device worker", kind)
 
     def _lost(self) -> None:
-        if self.conn is not None and self.exited is not None and not self.exited.done():
-            self._loop.remove_reader(self.conn.fileno())
-            self.conn.close()
+        if not self._reaping and self.exited is not None and not self.exited.done():
+            self._reaping = True
             self._loop.run_in_executor(None, self._reap)
 
     def _reap(self) -> None:
@@ -248,6 +265,26 @@ class Daemon:
     def current_result(self, wobj: int) -> StoredResult | None:
         return self.store.current(wobj)
 
+    def _cached_camera_calibration(self, *, required: bool):
+        """The camera calibration cached for this robot and camera, the one place a run's
+        preconditions on it are checked (the worker runs with what it is sent).
+
+        :raises CommandError: ``required`` (VERIFY) and none is cached (06)
+        :raises StoreError: ``required`` and the cache is unreadable; without ``required`` that
+            is logged and the run calibrates the camera afresh
+        """
+        identity = camera_identity(dict(self.config.robot), dict(self.config.camera))
+        try:
+            cached = self.store.camera_calibration(identity)
+        except StoreError as err:
+            if required:
+                raise
+            log.error("ignoring the cached camera calibration: %s", err)
+            return None
+        if cached is None and required:
+            raise CommandError(ErrorCode.NO_RESULT, "no camera calibration cached; run CAL first")
+        return cached
+
     @property
     def last_job(self) -> Job | None:
         """The last finished run (for the faces: its code, VERIFY's drift and verdict)."""
@@ -271,13 +308,13 @@ class Daemon:
             if stored is None:
                 raise CommandError(ErrorCode.NO_RESULT,
                                    f"no result for work object {wobj} to verify")
-            identity = camera_identity(dict(config.robot), dict(config.camera))
-            if self.store.camera_calibration(identity) is None:
-                raise CommandError(ErrorCode.NO_RESULT,
-                                   "no camera calibration cached; run CAL first")
+        # VERIFY needs the cached camera calibration; CAL reuses it unless FULL
+        cached = (None if verb == "CAL" and full
+                  else self._cached_camera_calibration(required=verb == "VERIFY"))
         job = Job(verb=verb, wobj=wobj, full=full, run_id=self.store.new_run_id(verb, wobj))
         sent = self.worker.send("job", {
             "run_id": job.run_id, "verb": verb, "wobj": wobj, "full": full, "config": config,
+            "camera_calibration": cached,
             "stored_base_T_wobj": None if stored is None else stored.base_T_wobj,
             "stored_run_id": "" if stored is None else stored.run_id, "origin": origin})
         if not sent:
@@ -586,6 +623,11 @@ class Daemon:
             host, port = self.server.address
             log.info("wocfd %s listening on %s:%d (state in %s)", __version__, host, port,
                      self.config.state_dir)
+            tasks.append(asyncio.create_task(self._supervise(), name="worker"))
+            tasks.append(asyncio.create_task(self._watch_disk(), name="disk"))
+            if self.disk_error:
+                self._disk_checked.set()
+            await asyncio.sleep(0)  # the worker starts first: the web page takes a while to import
             if self.config.web.enabled:
                 from .web import WebFace
                 self.web = WebFace(self)
@@ -595,10 +637,6 @@ class Daemon:
                     log.error("web page not started on %s:%d: %s; the command port runs on",
                               self.config.web.bind, self.config.web.port, err)
                     self.web = None
-            tasks.append(asyncio.create_task(self._supervise(), name="worker"))
-            tasks.append(asyncio.create_task(self._watch_disk(), name="disk"))
-            if self.disk_error:
-                self._disk_checked.set()
             self.faces = await start_faces(self)
             interval = watchdog_interval_s()
             if interval:

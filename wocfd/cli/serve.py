@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import dataclasses
+import errno
 import logging
 import shutil
 import signal
@@ -85,7 +86,7 @@ def sim_config(scene_path: str | None, state_dir: Path) -> Config:
     scene = load_scene(scene_path) if scene_path else default_scene()
     block = {"driver": "sim", "world": "serve"}
     if scene_path:
-        block["scene"] = str(Path(scene_path).resolve())
+        block["scene"] = str(Path(scene.source).resolve())   # the worker's directory may differ
     spec = scene.work_object_spec(id=1)
     return Config(source=f"--sim {scene_path or '(default scene)'}", robot=dict(block),
                   camera=dict(block), work_objects={spec.id: spec}, state_dir=state_dir)
@@ -168,7 +169,12 @@ def run_serve(args: argparse.Namespace) -> int:
         log.error("%s", err)
         return 1
     except OSError as err:  # e.g. the port is taken
-        log.error("cannot start: %s", err)
+        if err.errno == errno.EADDRINUSE:
+            log.error("cannot start: %s: another program (another wocfd?) listens on that "
+                      "port; stop it, or choose a free one with --port N (or server.port in "
+                      "the config)", err)
+        else:
+            log.error("cannot start: %s", err)
         return 1
     finally:
         if temp_dir is not None:
