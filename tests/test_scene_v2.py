@@ -18,7 +18,6 @@ from wocfd.sim.random_scenes import realistic_scene, write_scene
 from wocfd.sim.scene import (VERSION_2_KEYS, load_scene, parse_scene, scene_to_mapping)
 from wocfd.sim.world import SimWorld
 
-DATA = Path(__file__).parent / "data"
 SCENES = Path(resources.files("wocfd.sim")) / "scenes"
 
 
@@ -57,8 +56,7 @@ V1_RENDERS = {
 }
 
 
-@pytest.mark.parametrize("path", [SCENES / "default.yaml", DATA / "paper-table2.yaml",
-                                  SCENES / "paper-table2.yaml"])
+@pytest.mark.parametrize("path", [SCENES / "default.yaml", SCENES / "paper-table2.yaml"])
 def test_version_1_scenes_render_and_move_bit_for_bit_as_before(path):
     scene = load_scene(path)
     assert scene.version == 1
