@@ -12,7 +12,7 @@ import yaml
 from wocfd.sim import cell
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
-SCENE = str(Path(__file__).parent / "data" / "paper-table2.yaml")
+SCENE = str(Path(__file__).resolve().parents[1] / "sim" / "scenes" / "paper-table2.yaml")
 
 
 def modbus_cell_config(tmp_path, host, port, stream_port):
