@@ -38,7 +38,8 @@ def test_a_changed_detector_shows_as_differences(monkeypatch):
                         lambda *a, **k: [shift(d) for d in detect_cusps(*a, **k)])
     report = replay_run(RUNS / "verify")
     wheres = [d.where for d in report.differences]
-    assert sum("cusp px" in w for w in wheres) == 8          # every image of the run
+    images = json.loads((RUNS / "verify" / "record.json").read_text())["images"]
+    assert sum("cusp px" in w for w in wheres) == len(images)   # every image of the run
     assert "frame" in wheres or any("commanded" in w for w in wheres)
     assert not report.identical
 
