@@ -280,3 +280,14 @@ def test_actions_on_a_public_address_need_a_token():
     assert parse_config({**base, "web": {"bind": "0.0.0.0", "token": TOKEN}}, "c").web.token
     with pytest.raises(ConfigError, match="web.token"):
         parse_config({**base, "web": {"token": "short"}}, "cell.yaml")
+
+
+def test_the_diagram_lays_out_a_table_with_a_loop():
+    from wocfd.calibration.machine import CalState
+    from wocfd.web.views import machine_diagram
+
+    diagram = machine_diagram()   # TRANSITIONS loops back from CAMERA_CHECK
+    placed = {n["id"]: (n["col"], n["row"]) for n in diagram["nodes"]}
+    assert set(placed) == {s.value for s in CalState}
+    assert len(set(placed.values())) == len(placed)          # no two boxes on one place
+    assert placed["IDLE"] == (0, 0) and placed["DONE"][0] == diagram["columns"] - 1

@@ -45,15 +45,13 @@ def machine_diagram(table: Mapping = TRANSITIONS) -> dict[str, Any]:
     """States placed for drawing, from the transition table alone: the main path (every event
     but FAIL and ABORT) in columns by longest distance from IDLE, the states only errors lead
     to in a second row."""
-    main = {(src, ev): dst for (src, ev), dst in table.items() if ev not in _SIDE_EVENTS}
+    main = [(src, dst) for (src, ev), dst in table.items() if ev not in _SIDE_EVENTS]
+    forward = _without_back_edges(main, CalState.IDLE)
     column: dict[CalState, int] = {CalState.IDLE: 0}
-    changed = True
-    while changed:  # longest path over an acyclic table (validate() checked it ends)
-        changed = False
-        for (src, _), dst in main.items():
+    for _ in range(len(CalState)):  # longest path over the acyclic rest; bounded either way
+        for src, dst in forward:
             if src in column and column.get(dst, -1) < column[src] + 1:
                 column[dst] = column[src] + 1
-                changed = True
     side = [s for s in CalState if s not in column]
     width = max(column.values()) + 1
     nodes = [{"id": s.value, "col": c, "row": 0, "final": s in FINAL_STATES}
@@ -64,6 +62,28 @@ def machine_diagram(table: Mapping = TRANSITIONS) -> dict[str, Any]:
     edges = [{"from": src.value, "to": dst.value, "event": ev.value,
               "side": ev in _SIDE_EVENTS} for (src, ev), dst in table.items()]
     return {"columns": width, "rows": 2 if side else 1, "nodes": nodes, "edges": edges}
+
+
+def _without_back_edges(edges: list, start) -> list:
+    """``edges`` less those that close a cycle (a depth-first search from ``start``), so that
+    a table with a loop back (CAMERA_CHECK to CAMERA_ORIENTATION) still lays out left to right."""
+    out: dict = {}
+    for src, dst in edges:
+        out.setdefault(src, []).append(dst)
+    on_path, seen, back = set(), set(), set()
+
+    def visit(node) -> None:
+        seen.add(node)
+        on_path.add(node)
+        for nxt in out.get(node, []):
+            if nxt in on_path:
+                back.add((node, nxt))
+            elif nxt not in seen:
+                visit(nxt)
+        on_path.discard(node)
+
+    visit(start)
+    return [e for e in edges if e not in back]
 
 
 def frame_doc(base_T_wobj: np.ndarray) -> dict[str, Any]:
