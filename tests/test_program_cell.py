@@ -180,5 +180,9 @@ def test_a_program_that_stops_asking_fails_the_run_as_a_lost_robot(cell):
         time.sleep(0.3)
     assert "failed (10 timeout)" in c.log
     assert "took more than 2 s to report the end of move 4" in c.log
-    # the robot is gone: STATUS says so (until the program connects again)
-    assert c.ask("STATUS") == "OK,STATUS,NOTREADY,robot"
+    # the robot is gone: STATUS says so (until the program connects again), as soon as the
+    # device worker has reported it
+    deadline = time.monotonic() + 20.0
+    while (status := c.ask("STATUS")) != "OK,STATUS,NOTREADY,robot":
+        assert time.monotonic() < deadline, status
+        time.sleep(0.2)
