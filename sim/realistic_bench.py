@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import re
+import time
 import traceback
 
 import numpy as np
@@ -27,10 +28,18 @@ import numpy as np
 #: a result whose tool lands this much further from a point than through the true frame is wrong
 WRONG_MM = 0.25
 RUNS = ("run 1", "run 2")
+#: the issue's target: the tool lands within this of where it lands through the true frame
+TOOL_TARGET_MM = 0.05
 
 
-def run_scene(seed: int, method: str = "improved") -> list[dict]:
-    """Both runs of realistic scene ``seed``: one dict of numbers per run."""
+def run_scene(seed: int, method: str = "improved",
+              accept: tuple[float, float] | None = None) -> list[dict]:
+    """Both runs of realistic scene ``seed``: one dict of numbers per run.
+
+    :param accept: acceptance gates (max_uncertainty_mm, max_uncertainty_deg); None = defaults
+    """
+    import dataclasses
+
     from wocfd.calibration.engine import calibrate
     from wocfd.calibration.model import CalibrationParams
     from wocfd.errors import CalibrationError
@@ -39,7 +48,14 @@ def run_scene(seed: int, method: str = "improved") -> list[dict]:
     from .random_scenes import realistic_scene
     from .world import create_world, drop_world
 
+    from wocfd.calibration import run as seams
+
     scene = realistic_scene(seed)
+    params = CalibrationParams(method=method)
+    if accept is not None:
+        params = dataclasses.replace(params, accept=dataclasses.replace(
+            params.accept, max_uncertainty_mm=accept[0],
+            max_uncertainty_rad=math.radians(accept[1])))
     name = f"bench-realistic-{seed}-{method}"
     drop_world(name)
     world = create_world(name, scene)
@@ -52,24 +68,57 @@ def run_scene(seed: int, method: str = "improved") -> list[dict]:
             if run != RUNS[0]:
                 world.next_run()
             row = {"seed": seed, "method": method, "run": run}
+            cpu = _VisionCpu(seams)
             try:
-                result = calibrate(robot, camera, scene.work_object_spec(),
-                                   CalibrationParams(method=method), camera_calibration=cached)
+                result = calibrate(robot, camera, scene.work_object_spec(), params,
+                                   camera_calibration=cached)
             except CalibrationError as err:
                 row.update(outcome="refused", reason=str(err), code=err.code)
                 out.append(row)
                 continue
-            except Exception as err:   # a bug: counted, shown, never hidden
+            except Exception as err:  # noqa: BLE001 - a bug: counted, shown, never hidden
                 row.update(outcome="crash", reason=f"{type(err).__name__}: {err}",
                            trace=traceback.format_exc(limit=3))
                 out.append(row)
                 continue
+            finally:
+                cpu.restore()
             cached = cached or result.camera_calibration
             row.update(_score(world, result))
+            if cpu.seconds:
+                row["vision_cpu_ms_per_frame"] = 1e3 * cpu.seconds / max(1, result.stats.images)
             out.append(row)
     finally:
         drop_world(name)
     return out
+
+
+class _VisionCpu:
+    """Wraps the calibration's vision seams (``locate_feature``, ``detect_features`` of
+    ``wocfd.calibration.run``, where they exist) and adds up their CPU time (this process, all
+    threads): on a shared machine the wall time per frame measures the load as much as the
+    work. ``restore`` puts the seams back."""
+
+    SEAMS = ("locate_feature", "detect_features")
+
+    def __init__(self, module):
+        self.module, self.seconds = module, 0.0
+        self.saved = {n: getattr(module, n) for n in self.SEAMS if hasattr(module, n)}
+        for name, seam in self.saved.items():
+            setattr(module, name, self._timed(seam))
+
+    def _timed(self, seam):
+        def timed(*args, **kwargs):
+            t0 = time.process_time()
+            try:
+                return seam(*args, **kwargs)
+            finally:
+                self.seconds += time.process_time() - t0
+        return timed
+
+    def restore(self) -> None:
+        for name, seam in self.saved.items():
+            setattr(self.module, name, seam)
 
 
 def _score(world, result) -> dict:
@@ -98,11 +147,11 @@ def _score(world, result) -> dict:
     }
 
 
-def _stats(values) -> str:
+def _stats(values, fmt: str = "{:.4f}") -> str:
     a = np.asarray([v for v in values if v is not None], dtype=float)
     if a.size == 0:
         return "-"
-    return f"{a.mean():.4f} / {np.percentile(a, 95):.4f} / {a.max():.4f}"
+    return " / ".join(fmt.format(v) for v in (a.mean(), np.percentile(a, 95), a.max()))
 
 
 ROWS = [
@@ -113,11 +162,12 @@ ROWS = [
     ("... calibrated minus true frame, worst point (mm)", "tool_excess_mm"),
     ("tool-point error over the 5x5 grid, mean per run (mm)", "tool_grid_mean_mm"),
     ("... the same through the true frame (mm)", "tool_grid_true_mean_mm"),
-    ("moves", "moves"),
-    ("images", "images"),
-    ("robot time (s)", "robot_time_s"),
-    ("compute time (s)", "compute_time_s"),
-    ("vision time per frame (ms)", "vision_ms_per_frame"),
+    ("moves", "moves", "{:.1f}"),
+    ("images", "images", "{:.1f}"),
+    ("robot time (s)", "robot_time_s", "{:.1f}"),
+    ("compute time (s)", "compute_time_s", "{:.2f}"),
+    ("vision time per frame, wall (ms)", "vision_ms_per_frame", "{:.1f}"),
+    ("vision time per frame, CPU (ms)", "vision_cpu_ms_per_frame", "{:.1f}"),
 ]
 
 
@@ -135,12 +185,18 @@ def report(runs: list[dict]) -> str:
     for label, outcome in (("calibrated", "calibrated"), ("refused with a named cause", "refused"),
                            ("silent wrong answers", "wrong"), ("crashes", "crash")):
         lines.append(f"| {label} | " + " | ".join(share(by[r], outcome) for r in RUNS) + " |")
+    def near(rows):
+        scored = [x["tool_excess_mm"] for x in rows if x.get("tool_excess_mm") is not None]
+        return f"{sum(1 for e in scored if e <= TOOL_TARGET_MM)}/{len(scored)}"
+
+    lines.append(f"| tool-point error within {TOOL_TARGET_MM} mm of the true frame's at every "
+                 "designated point | " + " | ".join(near(by[r]) for r in RUNS) + " |")
     lines.append("| frame error within its stated 95 % bound | " + " | ".join(
         f"{sum(1 for x in by[r] if x.get('within_bound'))}/"
         f"{sum(1 for x in by[r] if 'within_bound' in x)}" for r in RUNS) + " |")
-    for label, key in ROWS:
-        cells = [_stats(x.get(key) for x in by[r] if x["outcome"] in ("calibrated", "wrong"))
-                 for r in RUNS]
+    for label, key, *fmt in ROWS:
+        cells = [_stats((x.get(key) for x in by[r] if x["outcome"] in ("calibrated", "wrong")),
+                        *fmt) for r in RUNS]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     others = [x for x in runs if x["outcome"] in ("refused", "crash", "wrong")]
     if others:

@@ -14,6 +14,12 @@ def _clear_sim_worlds():
     clear_worlds()
 
 
+def pytest_addoption(parser):
+    parser.addoption("--regen-golden", action="store_true", default=False,
+                     help="rewrite tests/data/protocol/*.txt with the replies the command port "
+                          "gives now (test_protocol_golden.py); review the diff")
+
+
 @pytest.fixture
 def world():
     return SimWorld(default_scene())

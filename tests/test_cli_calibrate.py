@@ -8,7 +8,7 @@ import numpy as np
 import yaml
 from cli_helpers import installed_wocfd
 
-DATA = Path(__file__).parent / "data"
+SCENES = Path(__file__).resolve().parents[1] / "sim" / "scenes"  # the bundled scenes
 
 
 def wocfd(*args, timeout=120):
@@ -17,7 +17,7 @@ def wocfd(*args, timeout=120):
 
 
 def test_calibrate_sim_json_prints_the_scene_readme_object():
-    proc = wocfd("calibrate", "--sim", "--scene", str(DATA / "paper-table2.yaml"), "--json")
+    proc = wocfd("calibrate", "--sim", "--scene", str(SCENES / "paper-table2.yaml"), "--json")
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     for key in ("work_object", "base_T_wobj", "points_mm", "residual_mm", "stats"):
@@ -33,6 +33,10 @@ def test_calibrate_sim_json_prints_the_scene_readme_object():
     assert 0.0 < quality["uncertainty_mm"] < 0.3 and 0.0 < quality["uncertainty_deg"] < 0.15
     assert quality["time_utc"].endswith("+00:00")
     assert out["truth_error"]["orientation_deg"] < 0.05
+    tool = out["tool_point_error"]        # an exact arm: through the true frame it is zero
+    assert tool["true_frame"]["points_max_mm"] < 1e-6
+    assert set(tool["calibrated"]["points_mm"]) == {"origin", "x_axis", "xy_plane"}
+    assert tool["calibrated"]["points_max_mm"] < 0.15 and tool["calibrated"]["unreachable"] == 0
     assert out["stats"]["robot_time_s"] < 20.0
     # progress on stderr: states and moves so far
     assert "CAMERA_ORIENTATION -> VIRTUAL_TCP  [moves 6," in proc.stderr
@@ -47,7 +51,7 @@ def test_calibrate_sim_without_a_file_uses_the_built_in_scene():
 
 
 def test_a_failed_calibration_exits_non_zero_with_one_clear_line(tmp_path):
-    scene = yaml.safe_load((DATA / "paper-table2.yaml").read_text())
+    scene = yaml.safe_load((SCENES / "paper-table2.yaml").read_text())
     scene["work_object"]["base_T_wobj"]["xyz"] = [900.0, 600.0, 88.0]   # nothing in view
     path = tmp_path / "empty.yaml"
     path.write_text(yaml.safe_dump(scene))
@@ -61,7 +65,7 @@ def test_a_failed_calibration_exits_non_zero_with_one_clear_line(tmp_path):
 
 
 def test_a_bad_scene_file_names_the_key(tmp_path):
-    scene = yaml.safe_load((DATA / "paper-table2.yaml").read_text())
+    scene = yaml.safe_load((SCENES / "paper-table2.yaml").read_text())
     scene["camera"]["fxx"] = 1000.0
     path = tmp_path / "bad.yaml"
     path.write_text(yaml.safe_dump(scene))
@@ -75,4 +79,5 @@ def test_bench_prints_the_table():
     assert proc.returncode == 0, proc.stderr
     assert "| calibrated | 1/1 (100 %) |" in proc.stdout
     assert "| position error (mm) |" in proc.stdout
+    assert "| tool-point error, designated points, max per run (mm) |" in proc.stdout
     assert "| vision time per frame (ms) |" in proc.stdout

@@ -94,6 +94,20 @@ def test_verify_remeasures_with_the_cached_camera_calibration(calibrated):
     assert "CAMERA_ORIENTATION" not in [t["to"] for t in record["transitions"]]
 
 
+def test_verify_without_a_cached_camera_calibration_is_refused_at_once(calibrated):
+    cache = calibrated.workdir / "state" / "camera"
+    aside = calibrated.workdir / "camera-aside"
+    cache.rename(aside)
+    try:
+        with calibrated.client() as c:
+            before = c.ask("STATUS")
+            reply = c.ask("VERIFY,1,300")
+            assert c.ask("STATUS") == before   # no run was started
+    finally:
+        aside.rename(cache)
+    assert reply == "ER,VERIFY,06,no camera calibration cached; run CAL first"
+
+
 def test_the_audit_record_holds_images_poses_transitions_and_timings(calibrated):
     store = Store(calibrated.workdir / "state")
     records = [store.read_audit(r) for r in store.audit_runs()]
@@ -101,12 +115,7 @@ def test_the_audit_record_holds_images_poses_transitions_and_timings(calibrated)
     run_dir = calibrated.workdir / "state" / "audit" / record["run_id"]
     pngs = [(run_dir / i["file"]).read_bytes() for i in record["images"]]
     assert pngs and all(png[:8] == b"\x89PNG\r\n\x1a\n" for png in pngs)
-    try:
-        from wocfd.vision import draw_detection  # noqa: F401
-    except ImportError:
-        pass
-    else:  # the detection is drawn in colour on the grey image
-        assert all(png[25] == 2 for png in pngs)
+    assert all(png[25] == 2 for png in pngs)   # the detection drawn in colour on the grey image
     assert record["moves"] and len(record["moves"][0]["commanded"]) == 4
     assert record["transitions"][0]["from"] in ("IDLE", "idle")
     assert record["timings"]["wall_s"] > 0.0
@@ -401,9 +410,6 @@ def test_missing_devices_keep_the_daemon_up_and_are_retried(tmp_path):
 
 
 def test_an_unreachable_ur_controller_is_reported_not_fatal(tmp_path):
-    from wocfd.plugins import ROBOT_GROUP, available
-    if "ur_rtde" not in available(ROBOT_GROUP):
-        pytest.skip("the ur_rtde robot plugin is not installed")
     # nothing listens on 127.0.0.9: the real driver's connect fails at once
     path, _ = sim_config(tmp_path, robot={"driver": "ur_rtde", "host": "127.0.0.9"})
     daemon = DaemonProcess(tmp_path, "--config", str(path)).start()

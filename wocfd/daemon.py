@@ -248,6 +248,26 @@ class Daemon:
     def current_result(self, wobj: int) -> StoredResult | None:
         return self.store.current(wobj)
 
+    def _cached_camera_calibration(self, *, required: bool):
+        """The camera calibration cached for this robot and camera, the one place a run's
+        preconditions on it are checked (the worker runs with what it is sent).
+
+        :raises CommandError: ``required`` (VERIFY) and none is cached (06)
+        :raises StoreError: ``required`` and the cache is unreadable; without ``required`` that
+            is logged and the run calibrates the camera afresh
+        """
+        identity = camera_identity(dict(self.config.robot), dict(self.config.camera))
+        try:
+            cached = self.store.camera_calibration(identity)
+        except StoreError as err:
+            if required:
+                raise
+            log.error("ignoring the cached camera calibration: %s", err)
+            return None
+        if cached is None and required:
+            raise CommandError(ErrorCode.NO_RESULT, "no camera calibration cached; run CAL first")
+        return cached
+
     @property
     def last_job(self) -> Job | None:
         """The last finished run (for the faces: its code, VERIFY's drift and verdict)."""
@@ -271,13 +291,13 @@ class Daemon:
             if stored is None:
                 raise CommandError(ErrorCode.NO_RESULT,
                                    f"no result for work object {wobj} to verify")
-            identity = camera_identity(dict(config.robot), dict(config.camera))
-            if self.store.camera_calibration(identity) is None:
-                raise CommandError(ErrorCode.NO_RESULT,
-                                   "no camera calibration cached; run CAL first")
+        # VERIFY needs the cached camera calibration; CAL reuses it unless FULL
+        cached = (None if verb == "CAL" and full
+                  else self._cached_camera_calibration(required=verb == "VERIFY"))
         job = Job(verb=verb, wobj=wobj, full=full, run_id=self.store.new_run_id(verb, wobj))
         sent = self.worker.send("job", {
             "run_id": job.run_id, "verb": verb, "wobj": wobj, "full": full, "config": config,
+            "camera_calibration": cached,
             "stored_base_T_wobj": None if stored is None else stored.base_T_wobj,
             "stored_run_id": "" if stored is None else stored.run_id, "origin": origin})
         if not sent:

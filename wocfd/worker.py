@@ -11,8 +11,8 @@ The parent sends (over a socket pair, ``multiprocessing.connection`` framing) ``
 ``("shutdown", None)``; the worker sends ``("devices", {...})``, ``("progress", {...})``,
 ``("finished", {...})`` and ``("frame", {...})``. A ``preview`` asks for one live-view frame
 (:mod:`wocfd.preview`): while idle the main thread grabs one, during a run the last image the
-run took is sent; at most one per ``preview.MIN_PERIOD_S``, and the robot never moves for it. The main
-thread connects the devices (with back-off), checks them while idle and runs one job at a
+run took is sent; at most one per ``preview.MIN_PERIOD_S``, and the robot never moves for it.
+The main thread connects the devices (with back-off), checks them while idle and runs one job at a
 time; a receiver thread takes the parent's messages, so an abort (and ``Robot.stop()``) gets
 through while a move blocks. When the parent goes away the worker aborts, stops the robot and
 exits.
@@ -32,8 +32,9 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 from . import __version__, geometry, preview
+from .calibration.engine import calibrate
 from .config import Config
-from .errors import CalibrationAborted, CommandError, ErrorCode, StoreError, WocfdError
+from .errors import CalibrationAborted, CommandError, ErrorCode, WocfdError
 from .logs import setup_logging
 from .replay import RecordingRobot, replay_inputs
 from .store import Store, camera_identity
@@ -61,30 +62,17 @@ def close_quietly(device) -> None:
 
 
 def _drawer():
-    """``wocfd.vision.draw_detection`` (the feature, the target pixel and a line of text) when
-    the vision module provides it, else the image as it is."""
-    try:
-        from .vision import draw_detection
-    except ImportError:
-        draw_detection = None
+    """``wocfd.vision.draw_detection`` (the feature, the target pixel and a line of text) for
+    the audit images; a drawing failure leaves the image as it is."""
+    from .vision import draw_detection
 
     def draw(image, detection, target_px=None):
-        if draw_detection is None:
-            return image
         try:
             return draw_detection(image, detection, target_px)
         except Exception as err:  # noqa: BLE001 (a drawing bug must not fail a calibration)
             log.debug("draw_detection failed: %s", err)
             return image
     return draw
-
-
-def _engine():
-    try:
-        from .calibration.engine import calibrate
-    except ImportError as err:
-        raise CommandError(ErrorCode.INTERNAL, "calibration engine not installed") from err
-    return calibrate
 
 
 @dataclasses.dataclass
@@ -96,6 +84,7 @@ class WorkerJob:
     wobj: int
     full: bool
     config: Config
+    camera_calibration: Any = None  # the daemon's cached one (VERIFY, CAL without FULL) or None
     stored_base_T_wobj: Any = None
     stored_run_id: str = ""
     origin: str = ""
@@ -259,7 +248,7 @@ class DeviceWorker:
             self.send("frame", preview.frame_message(
                 image, stamp, detection=detection, target_px=target, source="run",
                 purpose=purpose, seq=self._preview_seq))
-        except Exception as err:  # the live view must never disturb a run
+        except Exception as err:  # noqa: BLE001 (the live view must never disturb a run)
             log.debug("live view frame: %s", err)
 
     def idle_preview(self) -> None:
@@ -273,7 +262,7 @@ class DeviceWorker:
         self._preview_due()
         try:
             self.send("frame", preview.live_frame(self.camera, self._preview_seq))
-        except Exception as err:
+        except Exception as err:  # noqa: BLE001 (the live view is best effort)
             log.debug("live view frame: %s", err)
             self.send("frame", {"jpeg": b"", "error": f"camera: {short(err)}",
                                 "seq": self._preview_seq, "source": "live"})
@@ -330,7 +319,7 @@ class DeviceWorker:
             return
         try:
             text = camera.problem()
-        except Exception as err:  # a plugin bug: say so, do not stop the worker
+        except Exception as err:  # noqa: BLE001 (a plugin bug: say so, do not stop the worker)
             text = f"camera health check failed: {short(err)}"
         if text != self.camera_error:
             (log.warning if text else log.info)("camera %s", text or "delivers frames again")
@@ -437,26 +426,15 @@ class DeviceWorker:
         if finished is not None:  # a robot whose own program moves is told the run ended
             try:
                 finished(job.wobj, code, message)
-            except Exception as err:
+            except Exception as err:  # noqa: BLE001 (the run's outcome still goes out)
                 log.error("telling the robot the run ended: %s", err)
         self.send("finished", {"run_id": job.run_id, "code": code, "message": message,
                                **outcome.get("verify", {})})
 
     def calibrate(self, job: WorkerJob, config: Config, spec, observer) -> dict:
-        engine = _engine()
         identity = camera_identity(dict(config.robot), dict(config.camera))
-        cached = None
-        if job.verb == "VERIFY" or not job.full:
-            try:
-                cached = self.store.camera_calibration(identity)
-            except StoreError as err:
-                if job.verb == "VERIFY":
-                    raise
-                log.error("ignoring the cached camera calibration: %s", err)
+        cached = job.camera_calibration   # VERIFY's preconditions: checked by the daemon
         if job.verb == "VERIFY":
-            if cached is None:
-                raise CommandError(ErrorCode.NO_RESULT,
-                                   "no camera calibration cached; run CAL first")
             # Search where the part was last measured, not where the config says it should be.
             spec = dataclasses.replace(spec, nominal_base_T_wobj=job.stored_base_T_wobj)
         if self.needs_connect() or self.robot_error or self.camera_error:
@@ -464,10 +442,10 @@ class DeviceWorker:
         if job.abort.is_set():
             raise CalibrationAborted("START", job.abort_reason or "aborted")
         observer.audit.note("replay", replay_inputs(spec, config.calibration, cached))
-        result = engine(RecordingRobot(self.robot, observer.audit), self.camera, spec,
-                        config.calibration, camera_calibration=cached, observer=observer,
-                        abort=job.abort,
-                        camera_moved="fail" if job.verb == "VERIFY" else "recalibrate")
+        result = calibrate(RecordingRobot(self.robot, observer.audit), self.camera, spec,
+                           config.calibration, camera_calibration=cached, observer=observer,
+                           abort=job.abort,
+                           camera_moved="fail" if job.verb == "VERIFY" else "recalibrate")
         summary = result.to_dict()
         if job.verb == "VERIFY":
             drift_mm, drift_rad = geometry.frame_error(result.base_T_wobj,

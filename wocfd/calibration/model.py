@@ -48,7 +48,8 @@ class WorkObjectSpec:
     def __post_init__(self):
         roles = [p.role for p in self.points[:3]]
         if roles != list(FRAME_ROLES):
-            raise ValueError(f"the first three points must be {', '.join(FRAME_ROLES)}, got {roles}")
+            raise ValueError(f"the first three points must be {', '.join(FRAME_ROLES)}, "
+                             f"got {roles}")
         if any(p.role != "extra" for p in self.points[3:]):
             raise ValueError("points after the first three must have the role 'extra'")
         names = [p.name for p in self.points]
@@ -87,12 +88,15 @@ class CalibrationParams:
     #: the image pixel whose line of sight carries the virtual TCP; None = wherever the anchor
     #: cusp is in the first image (saves centring moves; any pixel works)
     target_px: tuple[float, float] | None = None
-    #: translation of each camera-orientation move (step A), +- along base x, y and z
-    orientation_step_mm: float = 20.0
-    #: rotation about the line of sight used to find the virtual TCP (step B)
-    vtcp_rotation_rad: float = math.radians(90.0)
-    #: tilt between the two views (step C)
-    second_view_tilt_rad: float = math.radians(45.0)
+    #: translation of each camera-orientation move (step A), +- along base x, y and z (15 mm:
+    #: the same accuracy as 20 on the benchmark, 0.25 s less robot time)
+    orientation_step_mm: float = 15.0
+    #: rotation about the line of sight used to find the virtual TCP (step B); 60 deg measures
+    #: the line 1.4x less precisely than 90 deg and saves about 1 s (docs/benchmarks.md)
+    vtcp_rotation_rad: float = math.radians(60.0)
+    #: tilt between the two views (step C); 40 deg: 12 % less depth precision than 45, 0.3 s
+    #: less robot time, within the accuracy targets (docs/benchmarks.md)
+    second_view_tilt_rad: float = math.radians(40.0)
     #: view 2 must see the part plane within this angle of its normal
     max_view_angle_rad: float = math.radians(55.0)
     #: a view counts as centred when the feature is this close to the target pixel
@@ -112,6 +116,9 @@ class CalibrationParams:
     nominal_error_mm: float = 25.0
     nominal_error_rad: float = math.radians(8.0)
     nominal_tilt_rad: float = math.radians(3.0)
+    #: where nothing is found within those, the search widens up to this capture range
+    capture_mm: float = 50.0
+    capture_rad: float = math.radians(15.0)
     #: geometric consistency: significance of the test on the points' distances, and a misfit
     #: (mm) always accepted (a part may differ from its drawing by that much)
     consistency_significance: float = 0.001
@@ -172,7 +179,7 @@ class CameraCalibration:
         }
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "CameraCalibration":
+    def from_dict(cls, data: dict[str, Any]) -> CameraCalibration:
         """:raises KeyError, ValueError: when ``data`` is not a camera calibration"""
         r = np.asarray(data["flange_R_camera"], dtype=float)
         p = np.asarray(data["flange_p_vtcp"], dtype=float)
