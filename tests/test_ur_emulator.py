@@ -78,6 +78,7 @@ def test_blocking_movel_ends_exactly_on_the_target(receive, control, emulator):
     target[2] -= 0.02
     world_before = emulator.control.status()["world_time_s"]
     assert control.moveL(target, 0.25, 1.2)
+    caught_up(receive, emulator)      # the receive interface streams on its own connection
     reached = receive.getActualTCPPose()
     assert np.allclose(reached[:3], target[:3], atol=1e-12)
     assert _rotation_close(reached, target)
@@ -187,6 +188,7 @@ def test_upper_range_registers():
             target = r.getActualTCPPose()
             target[2] -= 0.01
             assert c.moveL(target)
+            caught_up(r, emu)
             assert r.getActualTCPPose()[2] == pytest.approx(target[2], abs=1e-12)
             program = [e for e in emu.control.events() if e.get("event") == "program"][-1]
             assert program["int_offset"] == 24 and program["float_offset"] == 24

@@ -390,6 +390,15 @@ class UrController:
             self.runtime = PLAYING
         return "Starting program"
 
+    def load(self, program: str) -> str:
+        """Dashboard or pendant load: stops what runs, loads the program file."""
+        name = os.path.basename(program)
+        if name not in self.options.programs:
+            return f"File not found: {program}"
+        self.stop_program("load")
+        self.loaded_program = name
+        return f"Loading program: /programs/{name}"
+
     def _resume(self, now: float) -> None:
         m = self.interrupted
         self.interrupted = None
@@ -658,13 +667,7 @@ class UrController:
             self.runtime = PAUSED
             return "Pausing program"
         if low.startswith("load "):
-            wanted = cmd[5:].strip()
-            name = os.path.basename(wanted)
-            if name not in self.options.programs:
-                return f"File not found: {wanted}"
-            self.stop_program("load")
-            self.loaded_program = name
-            return f"Loading program: /programs/{name}"
+            return self.load(cmd[5:].strip())
         if low == "unlock protective stop":
             if not self.fault("protective_stop"):
                 return "Cannot unlock protective stop until 5s after occurrence. Always " \

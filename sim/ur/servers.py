@@ -7,7 +7,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import os
 import socket
 import struct
 import threading
@@ -503,10 +502,10 @@ class UrEmulator:
             if cmd == "pendant":
                 action = r.get("action")
                 if action == "load":
-                    return {"reply": self._pendant_load(str(r["program"]))}
+                    return {"reply": c.load(str(r["program"]))}   # local control allows it
                 if action == "play":
                     if r.get("program"):
-                        self._pendant_load(str(r["program"]))
+                        c.load(str(r["program"]))
                     return {"reply": c.play()}
                 if action == "stop":
                     c.stop_program("pendant stop")
@@ -531,15 +530,6 @@ class UrEmulator:
                 return {}
         raise ValueError(f"unknown control command {cmd!r}")
 
-    def _pendant_load(self, program: str) -> str:
-        """Load on the teach pendant (allowed in local control)."""
-        c = self.controller
-        name = os.path.basename(program)
-        if name not in self.options.programs:
-            return f"File not found: {program}"
-        c.stop_program("load")
-        c.loaded_program = name
-        return f"Loading program: /programs/{name}"
 
 
 def _read_programs(sock: socket.socket, closing: Callable[[], bool], idle_s: float = 0.05,
