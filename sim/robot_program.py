@@ -90,10 +90,8 @@ def text_to_pose(conv: str, numbers: list[float]) -> np.ndarray:
         r = np.eye(3) if np.linalg.norm(v) == 0 else geometry.axis_angle_to_matrix(v, angle)
         return geometry.make_transform(r, np.array([x, y, z]))
     a, b, c = (math.radians(v) for v in rot)
-    if conv == "KUKA":
-        r = _rz(a) @ _ry(b) @ _rx(c)
-    else:                                      # FANUC W,P,R and RPY roll,pitch,yaw
-        r = _rz(c) @ _ry(b) @ _rx(a)
+    # KUKA A,B,C: Rz(A) Ry(B) Rx(C); FANUC W,P,R and RPY roll,pitch,yaw: Rz(R) Ry(P) Rx(W)
+    r = _rz(a) @ _ry(b) @ _rx(c) if conv == "KUKA" else _rz(c) @ _ry(b) @ _rx(a)
     return geometry.make_transform(r, np.array([x, y, z]))
 
 
@@ -187,12 +185,13 @@ def run_program(world, conv: str, command: tuple[str, int], program: tuple[str, 
                 kind, fields = parse_next_reply(conv, reply)
                 if kind == "WAIT":
                     # wocfd has this program's pose now: start the run (once a second while
-                    # the daemon still says NOTREADY, as it does until it has seen the pose)
+                    # the daemon still says not ready, 05, as it does until it has seen the
+                    # pose, or busy, 04, while it wraps up a run that just ended)
                     if not started and time.monotonic() - last_try >= 1.0:
                         last_try = time.monotonic()
                         answer = cmd.ask(f"CAL,{wobj}" + (",FULL" if full else ""))
                         started = answer.startswith("OK")
-                        if not started and (not answer.startswith("ER,CAL,05") or
+                        if not started and (answer[:9] not in ("ER,CAL,05", "ER,CAL,04") or
                                             time.monotonic() > deadline):
                             return Outcome(False, f"CAL refused: {answer}")
                     continue
@@ -268,17 +267,19 @@ def main(argv: list[str] | None = None) -> int:
     from .world import SimWorld
 
     scene = load_scene(args.scene) if args.scene else default_scene()
-    world = SimWorld(scene)
-    stream = start_stream(world, host=args.stream_host, port=args.stream_port)
+    cell = _Cell(scene, SimWorld)
+    stream = start_stream(cell, host=args.stream_host, port=args.stream_port)
     print(f"robot-program: camera stream {stream.url}", flush=True)
     transcript: list[str] = []
     failed = False
     try:
-        for conv in args.convention:
-            outcome = run_program(world, conv, args.command, args.program, args.wobj,
+        for i, conv in enumerate(args.convention):
+            if i:
+                cell.restart()
+            outcome = run_program(cell.world, conv, args.command, args.program, args.wobj,
                                   time_scale=args.time_scale, transcript=transcript,
                                   vanish_after=args.vanish_after, full=args.full)
-            _print_outcome(world, conv, outcome, args.json)
+            _print_outcome(cell.world, conv, outcome, args.json)
             failed = failed or not outcome.ok
     finally:
         stream.close()
@@ -286,6 +287,29 @@ def main(argv: list[str] | None = None) -> int:
             with open(args.transcript, "w", encoding="ascii") as f:
                 f.write("\n".join(transcript) + "\n")
     return 1 if failed else 0
+
+
+class _Cell:
+    """What the camera stream shows: the current world. Every run after the first starts in a
+    fresh world of the same scene (robot at its start pose, the same noise), so the runs of
+    several conventions are comparable with each other and with an in-process run."""
+
+    def __init__(self, scene, make_world):
+        self.scene, self.make_world = scene, make_world
+        self.world = make_world(scene)
+
+    def restart(self) -> None:
+        self.world = self.make_world(self.scene)
+
+    def render(self):
+        return self.world.render()
+
+    @property
+    def clock(self):
+        return self                 # the stream keeps clock.now: follow the current world
+
+    def now(self) -> float:
+        return self.world.clock.now()
 
 
 def _print_outcome(world, conv: str, outcome: Outcome, as_json: bool) -> None:

@@ -92,8 +92,8 @@ class DaemonProcess:
         return self.log_path.read_bytes()[self._offset:].decode(errors="replace")
 
     def _listening(self) -> bool:
-        """Both ports read from the log: the web page starts right after the command port,
-        unless it is switched off (then 3 s without it is enough)."""
+        """Both ports read from the log: the web page starts right after the command port (its
+        imports take a few seconds on a loaded machine), unless it is switched off."""
         text = self._new_log()
         match = LISTENING.search(text)
         if not match:
@@ -102,7 +102,7 @@ class DaemonProcess:
         if self._listening_at is None:
             self._listening_at = time.monotonic()
         web = WEB.search(text)
-        if web or time.monotonic() - self._listening_at > 3.0:
+        if web or "--no-web" in self.serve_args or time.monotonic() - self._listening_at > 30.0:
             self.web_port = int(web.group(1)) if web else 0
             return True
         return False
