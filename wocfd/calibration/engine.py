@@ -90,8 +90,9 @@ SERVO_NOISE_FACTOR = 3.0
 POINT_PRIOR_SIGMA_MM = 10.0
 #: Monte Carlo samples of the frame's 95 % bound (its own scatter: a few per cent)
 UNCERTAINTY_SAMPLES = 400
-#: the noise estimate is the upper limit at this confidence (chi-square quantile 1 - this)
-NOISE_CONFIDENCE = 0.7
+#: the noise estimate is the limit at this confidence (chi-square quantile 1 - this; 0.5 = the
+#: median: with every image's noise treated alike the bound was conservative already)
+NOISE_CONFIDENCE = 0.5
 #: the detector's own noise floor (px): what the images of a perfectly repeatable robot show
 DETECTION_FLOOR_PX = 0.03
 #: a cached camera calibration that did not record its virtual TCP's covariance: assume this
@@ -1032,16 +1033,15 @@ class ImprovedRun(RunBase):
         for t in points:
             obs = list(t.observations)
             r = steps.observation_residuals(obs, m.flange_p_vtcp, m.camera, t.estimate)
-            chi2 += float(np.sum((unit_weights(obs)[:, None] * r) ** 2))
+            chi2 += float(np.sum(r ** 2))       # every image is as noisy (the weights model fit)
             dof += 2 * len(obs) - 3
         if self.second is not None:
             obs = [o for o, _ in self.anchor_obs]
             r = steps.observation_residuals(obs, m.flange_p_vtcp, m.camera,
                                             self.second.base_p_anchor)
-            chi2 += float(np.sum((unit_weights(obs)[:, None] * r) ** 2))
+            chi2 += float(np.sum(r ** 2))
             dof += 2 * len(obs) - 5           # X and I, less the exact depth-match row
-        # the residuals of one run are few: take the one-sigma upper confidence limit of the
-        # noise they show (70 %), not its most likely value (which understates it in half the runs)
+        # chi2 / the median of chi-square(dof): the run's few residuals give the noise
         seen = math.sqrt(chi2 / identity.chi2_quantile(dof, NOISE_CONFIDENCE)) if dof > 0 else 0.0
         prior = math.hypot(DETECTION_FLOOR_PX, self.params.robot_repeatability_mm *
                            m.scale_px_per_mm)

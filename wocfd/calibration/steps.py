@@ -368,34 +368,42 @@ def observation_residuals(observations: list[Observation], flange_p_vtcp: np.nda
 
 def point_information(observations: list[Observation], camera: LocalCamera,
                       weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For :func:`triangulate`'s point with per-image weights (1 = an image of unit pixel
-    noise): its covariance per unit pixel variance, ``(A^T W^2 A)^-1``, and its gain on the
-    virtual TCP, ``dX/dI`` (3x3): how a virtual-TCP error moves the point."""
-    rows, gain_rows = [], []
+    """For :func:`triangulate`'s point with per-image weights w (its rows are scaled by w):
+    its covariance per unit pixel variance when every image has the same noise (the weights
+    only say how well the affine model fits, not how noisy an image is), the sandwich
+    ``N (A^T W^4 A) N`` with ``N = (A^T W^2 A)^-1``; and its gain on the virtual TCP,
+    ``dX/dI`` (3x3): how a virtual-TCP error moves the point."""
+    rows, rows2, gain_rows = [], [], []
     for obs, wk in zip(observations, weights):
         j = point_jacobian(obs.base_T_flange[:3, :3], camera)
         rows.append(wk * j)
+        rows2.append(wk * wk * j)
         gain_rows.append(wk * camera.jacobian)        # d(rhs)/dI of the image's equation
-    a = np.vstack(rows)
-    cov = np.linalg.inv(a.T @ a)
-    return cov, cov @ a.T @ np.vstack(gain_rows)
+    a, a2 = np.vstack(rows), np.vstack(rows2)
+    n = np.linalg.inv(a.T @ a)
+    return n @ (a2.T @ a2) @ n, n @ a.T @ np.vstack(gain_rows)
 
 
 def vtcp_covariance(observations: list[Observation], camera: LocalCamera,
                     depth_prior_sigma_mm: float, weights: np.ndarray,
                     pixel_sigma: float) -> np.ndarray:
-    """Covariance (mm^2, flange frame) of :func:`solve_feature_and_vtcp`'s virtual TCP when each
-    image's offset has noise ``pixel_sigma / weight`` px (the depth-match row is exact)."""
+    """Covariance (mm^2, flange frame) of :func:`solve_feature_and_vtcp`'s virtual TCP when every
+    image's offset has noise ``pixel_sigma`` px and the least squares weighs its rows by
+    ``weights`` (a sandwich, as :func:`point_information`; the depth-match row is exact, the
+    depth prior is information)."""
     axis = camera.sight
     first = observations[0].base_T_flange
-    rows = []
+    rows, rows2 = [], []
     for obs, wk in zip(observations, weights):
         m_x, m_i, _ = observation_rows(obs, camera)
-        rows.append(wk / pixel_sigma * np.hstack([m_x, m_i]))
-    rows.append(1e6 * np.hstack([axis @ first[:3, :3].T, -axis])[None, :])
-    rows.append(np.hstack([np.zeros(3), axis])[None, :] / depth_prior_sigma_mm)
-    a = np.vstack(rows)
-    return np.linalg.inv(a.T @ a)[3:, 3:]
+        rows.append(wk * np.hstack([m_x, m_i]))
+        rows2.append(wk * wk * pixel_sigma * np.hstack([m_x, m_i]))
+    exact = 1e6 * np.hstack([axis @ first[:3, :3].T, -axis])[None, :]
+    prior = np.hstack([np.zeros(3), axis])[None, :] / depth_prior_sigma_mm   # as the solver
+    a = np.vstack(rows + [exact, prior])
+    n = np.linalg.inv(a.T @ a)
+    noise = np.vstack(rows2 + [np.zeros_like(exact), prior])      # each row times its noise
+    return (n @ (noise.T @ noise) @ n)[3:, 3:]
 
 
 # --- step E: the frame -----------------------------------------------------------------------
