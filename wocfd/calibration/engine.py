@@ -1033,13 +1033,14 @@ class ImprovedRun(RunBase):
         for t in points:
             obs = list(t.observations)
             r = steps.observation_residuals(obs, m.flange_p_vtcp, m.camera, t.estimate)
-            chi2 += float(np.sum(r ** 2))       # every image is as noisy (the weights model fit)
+            # weighted: far from the target pixel a residual is mostly the affine model's error
+            chi2 += float(np.sum((unit_weights(obs)[:, None] * r) ** 2))
             dof += 2 * len(obs) - 3
         if self.second is not None:
             obs = [o for o, _ in self.anchor_obs]
             r = steps.observation_residuals(obs, m.flange_p_vtcp, m.camera,
                                             self.second.base_p_anchor)
-            chi2 += float(np.sum(r ** 2))
+            chi2 += float(np.sum((unit_weights(obs)[:, None] * r) ** 2))
             dof += 2 * len(obs) - 5           # X and I, less the exact depth-match row
         # chi2 / the median of chi-square(dof): the run's few residuals give the noise
         seen = math.sqrt(chi2 / identity.chi2_quantile(dof, NOISE_CONFIDENCE)) if dof > 0 else 0.0
