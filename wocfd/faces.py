@@ -26,6 +26,7 @@ from importlib import metadata
 from typing import Any, Protocol
 
 from .errors import ConfigError, DriverNotFoundError, DriverUnavailableError
+from .plugins import missing_module_hint
 from .server import Backend, JobView
 
 log = logging.getLogger(__name__)
@@ -154,7 +155,10 @@ def load_face(section: str) -> type[Face]:
         raise DriverNotFoundError(f"no face named {name!r} is installed")
     try:
         cls = matches[0].load()
-    except Exception as err:  # an extra that is not installed, or a broken plugin
+    except ModuleNotFoundError as err:  # an extra that is not installed
+        raise DriverUnavailableError(f"face {name!r} ({matches[0].value}) needs "
+                                     f"{missing_module_hint(err)}") from err
+    except Exception as err:  # a broken plugin
         raise DriverUnavailableError(f"face {name!r} ({matches[0].value}) failed to import: "
                                      f"{type(err).__name__}: {err}") from err
     if not (isinstance(cls, type) and issubclass(cls, Face)):
@@ -163,11 +167,12 @@ def load_face(section: str) -> type[Face]:
 
 
 async def start_faces(backend: FaceBackend) -> list[Face]:
-    """Start every face whose section is in the config; on a failure the ones already started
-    are closed again.
+    """Start every face whose section is in the config. A face whose port cannot be bound is
+    logged and left out: the cell runs on with the command port (as it does without its web
+    page), and the PLC sees its connection refused.
 
-    :raises ConfigError: a configured face is not installed or cannot be imported
-    :raises OSError: a face's port cannot be bound
+    :raises ConfigError: a configured face is not installed or cannot be imported (the ones
+        already started are closed again)
     """
     config = backend.config
     started: list[Face] = []
@@ -182,7 +187,13 @@ async def start_faces(backend: FaceBackend) -> list[Face]:
                 raise ConfigError(config.source, section, f"{err} (is its extra installed? "
                                   f"pip install 'wocfd[{SECTIONS[section][0]}]')") from err
             face = cls(backend, settings)
-            await face.start()
+            try:
+                await face.start()
+            except OSError as err:
+                log.error("%s face not started on %s:%d: %s; the command port runs on",
+                          face.title, settings.bind, settings.port, err)
+                await face.close()
+                continue
             started.append(face)
             host, port = face.address
             log.info("%s face on %s:%d", face.title, host, port)

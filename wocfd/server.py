@@ -477,7 +477,8 @@ def quality_fields(stored) -> list[str]:
     except (KeyError, TypeError, ValueError):
         values, points = (math.nan,), 0
     if not all(math.isfinite(v) for v in values):
-        raise CommandError(ErrorCode.NO_RESULT, f"no uncertainty recorded for work object {stored.work_object}")
+        raise CommandError(ErrorCode.NO_RESULT,
+                           f"no uncertainty recorded for work object {stored.work_object}")
     return [fixed(values[0], 3), fixed(values[1], 4), fixed(values[2], 3), str(points),
             stored.time_utc]
 
@@ -696,6 +697,8 @@ class CommandServer:
                         info.blocked_since = time.monotonic()
                         await asyncio.wait_for(writer.drain(), self.write_timeout_s)
                         info.blocked_since = 0.0
+                    else:  # fairness: one request, then the other clients' turn
+                        await asyncio.sleep(0)
                 info.partial = splitter.pending
         except asyncio.TimeoutError:
             log.warning("client %s: dropped, it stopped reading replies", peer)

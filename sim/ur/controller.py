@@ -11,9 +11,10 @@ import re
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from types import SimpleNamespace
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -668,7 +669,7 @@ class UrController:
             if not self.fault("protective_stop"):
                 return "Cannot unlock protective stop until 5s after occurrence. Always " \
                        "inspect cause of protective stop before unlocking"
-            setattr(self.faults, "protective_stop", False)
+            self.faults.protective_stop = False
             return "Protective stop releasing"
         if low == "close safety popup":
             return "closing safety popup"
@@ -685,6 +686,7 @@ class UrController:
     def status(self) -> dict[str, Any]:
         now = self.wall()
         return {
+            "timestamp": self.timestamp(now),      # RTDE's: a sample this new is after now
             "flange_mm": geometry.translation(self.flange_now(now)).tolist(),
             "base_T_flange": self.flange_now(now).tolist(),
             "tcp_pose": ur_pose(self.tcp_pose_now(now)).tolist(),

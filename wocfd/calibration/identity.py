@@ -21,8 +21,8 @@ that explains most of the misfit is named.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -62,7 +62,7 @@ class Appearance:
     min_leg_px: float = math.inf
 
     @classmethod
-    def of(cls, detection) -> "Appearance":
+    def of(cls, detection) -> Appearance:
         return cls(float(detection.opening_rad), float(detection.bisector_rad),
                    float(min(detection.legs_px)))
 
@@ -70,13 +70,13 @@ class Appearance:
     def reliable(self) -> bool:
         return self.min_leg_px >= APPEARANCE_MIN_LEG_PX
 
-    def misfit(self, other: "Appearance") -> tuple[float, float]:
+    def misfit(self, other: Appearance) -> tuple[float, float]:
         """(opening difference, bisector difference) in rad, the latter wrapped to 0..pi."""
         d_open = abs(self.opening_rad - other.opening_rad)
         d_bis = abs((self.bisector_rad - other.bisector_rad + math.pi) % (2 * math.pi) - math.pi)
         return d_open, d_bis
 
-    def matches(self, other: "Appearance") -> bool:
+    def matches(self, other: Appearance) -> bool:
         """Could be the same cusp; always, when either is not :attr:`reliable`."""
         if not (self.reliable and other.reliable):
             return True

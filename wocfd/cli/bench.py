@@ -38,6 +38,9 @@ def register(subparsers) -> None:
                    help="clean: the random scenes as they are (default); realistic: the same "
                         "cells with a real cell's imperfections (docs/benchmarks.md), two runs "
                         "each, scored by the tool-point error")
+    p.add_argument("--accept", nargs=2, type=float, metavar=("MM", "DEG"),
+                   help="with --world realistic: the acceptance gates max_uncertainty_mm and "
+                        "max_uncertainty_deg (default: the calibration's defaults)")
     p.set_defaults(func=run)
 
 
@@ -54,7 +57,7 @@ def run_one(seed: int, method: str) -> dict:
     scene = random_scenes.random_scene(seed)
     name = f"bench-{seed}-{method}"
     drop_world(name)
-    create_world(name, scene)
+    world = create_world(name, scene)
     robot, camera = SimRobot(world=name), SimCamera(world=name)
     robot.connect()
     camera.open()
@@ -68,7 +71,11 @@ def run_one(seed: int, method: str) -> dict:
     finally:
         drop_world(name)
     pos, ang = geometry.frame_error(result.base_T_wobj, scene.work_object.base_T_wobj)
+    tool = world.score(result.base_T_wobj,
+                       result.camera_calibration.view1_base_R_flange)["tool_point_error"]
     s = result.stats
+    out.update(tool_points_max_mm=tool["calibrated"]["points_max_mm"],
+               tool_grid_mean_mm=tool["calibrated"]["grid_mean_mm"])
     out.update(ok=True, position_mm=pos, orientation_deg=math.degrees(ang), moves=s.moves,
                images=s.images, servo_iterations=s.servo_iterations, robot_time_s=s.robot_time_s,
                compute_time_s=s.compute_time_s,
@@ -86,6 +93,8 @@ def _stats(values: list[float]) -> tuple[float, float, float]:
 ROWS = [
     ("position error (mm)", "position_mm", "{:.4f}"),
     ("orientation error (deg)", "orientation_deg", "{:.4f}"),
+    ("tool-point error, designated points, max per run (mm)", "tool_points_max_mm", "{:.4f}"),
+    ("tool-point error, 5x5 grid, mean per run (mm)", "tool_grid_mean_mm", "{:.4f}"),
     ("moves", "moves", "{:.1f}"),
     ("images", "images", "{:.1f}"),
     ("servo iterations", "servo_iterations", "{:.1f}"),
@@ -304,20 +313,24 @@ def run_realistic(args: argparse.Namespace) -> int:
     """``--world realistic``: the improved procedure in realistic scenes (sim.realistic_bench)."""
     from ..sim import realistic_bench
     seeds = [args.seed + i for i in range(args.scenes)]
+    accept = tuple(args.accept) if args.accept else None
     t0 = time.perf_counter()
     if args.jobs > 1:
         with ProcessPoolExecutor(args.jobs) as pool:
-            runs = [r for rows in pool.map(realistic_bench.run_scene, seeds) for r in rows]
+            runs = [r for rows in pool.map(realistic_bench.run_scene, seeds,
+                                           ["improved"] * len(seeds), [accept] * len(seeds))
+                    for r in rows]
     else:
         runs = []
         for k, seed in enumerate(seeds, 1):
-            rows = realistic_bench.run_scene(seed)
+            rows = realistic_bench.run_scene(seed, "improved", accept)
             runs += rows
             print(f"wocfd bench: {k}/{len(seeds)} realistic scene {seed}: "
                   + ", ".join(f"{r['run']} {r['outcome']}" for r in rows),
                   file=sys.stderr, flush=True)
     wall = time.perf_counter() - t0
-    print(f"wocfd bench --world realistic --scenes {args.scenes} --seed {args.seed}"
+    gates = f" --accept {accept[0]:g} {accept[1]:g}" if accept else ""
+    print(f"wocfd bench --world realistic --scenes {args.scenes} --seed {args.seed}{gates}"
           f" ({wall:.0f} s wall)\n")
     print(realistic_bench.report(runs))
     if args.json:
