@@ -342,7 +342,7 @@ class ImprovedRun(RunBase):
         log.warning("camera moved since its calibration (%s): running the camera steps", summary)
         # from where the run started (the search pose): the camera steps' moves are planned
         # for a cusp in view there, not for wherever the last point left the robot
-        self.move_to(self.start_pose, "back to the start for the camera steps")
+        self._move_in_steps(self.start_pose, "back to the start for the camera steps")
         self.model = None
         self.points = None
         self.machine.fire(CalEvent.CAMERA_MOVED, summary)
@@ -674,6 +674,20 @@ class ImprovedRun(RunBase):
         self.view = min((1, 2), key=lambda v: geometry.rotation_between(
             here, geometry.make_transform(self.model.view_R(v))))     # start in the nearer view
         return self.model
+
+    def _move_in_steps(self, target: np.ndarray, purpose: str) -> None:
+        """A straight move cut into pieces the safety gate's maximum step allows."""
+        limits = self.robot.gate.limits
+        start = self.pose.copy()
+        dist, ang = geometry.pose_distance(start, target)
+        n = max(1, math.ceil(max(dist / (0.9 * limits.max_step_mm),
+                                 ang / (0.9 * limits.max_step_rad))))
+        turn = geometry.matrix_to_rotvec(start[:3, :3].T @ target[:3, :3])
+        for k in range(1, n + 1):
+            t = k / n
+            r = start[:3, :3] @ geometry.rotvec_to_matrix(t * turn)
+            self.move_to(geometry.make_transform(r, start[:3, 3] + t * (target[:3, 3] -
+                                                                        start[:3, 3])), purpose)
 
     def check_camera(self) -> CameraCheck:
         """Does the cached model still predict what the camera sees? With the last point (or
