@@ -72,8 +72,8 @@ def bump_camera(scene: Scene, deg: float, mm: float, axis: np.ndarray, seed: int
     bump = geometry.make_transform(geometry.axis_angle_to_matrix(axis, math.radians(deg)),
                                    axis * mm)
     cam = scene.camera
-    return scene.replace(camera=dataclasses.replace(cam, flange_T_camera=cam.flange_T_camera @ bump),
-                         seed=seed)
+    moved = dataclasses.replace(cam, flange_T_camera=cam.flange_T_camera @ bump)
+    return scene.replace(camera=moved, seed=seed)
 
 
 def _distractor(base: Scene, rng: np.random.Generator, seed: int) -> Case:
