@@ -18,7 +18,7 @@ from wocfd.sim.plugins import SimCamera, SimRobot
 from wocfd.sim.scene import load_scene
 from wocfd.sim.world import create_world
 
-DATA = Path(__file__).parent / "data"
+SCENES = Path(__file__).resolve().parents[1] / "sim" / "scenes"  # the bundled scenes
 #: every refusal names one of these causes
 CAUSES = ("ambiguous", "no cusp fits", "feature lost", "do not fit the part",
           "misses the acceptance gates", "camera moved", "out of the robot's reach",
@@ -57,7 +57,7 @@ def honest_or_refused(scene, **kwargs):
     ({"d1": [-2.04, 19.90, 0.0]}, 4),
 ])
 def test_a_second_cusp_20_mm_from_the_origin_is_never_taken_for_it(extra, seed):
-    scene = with_features(load_scene(DATA / "paper-table2.yaml"), extra).replace(seed=seed)
+    scene = with_features(load_scene(SCENES / "paper-table2.yaml"), extra).replace(seed=seed)
     outcome = honest_or_refused(scene)
     if isinstance(outcome, CalibrationError):
         assert "origin" in outcome.reason
