@@ -90,8 +90,9 @@ SERVO_NOISE_FACTOR = 3.0
 POINT_PRIOR_SIGMA_MM = 10.0
 #: Monte Carlo samples of the frame's 95 % bound (its own scatter: a few per cent)
 UNCERTAINTY_SAMPLES = 400
-#: the noise estimate is the upper limit at this confidence (chi-square quantile 1 - this)
-NOISE_CONFIDENCE = 0.7
+#: the noise estimate is the limit at this confidence (chi-square quantile 1 - this; 0.5 = the
+#: median: with every image's noise treated alike the bound was conservative already)
+NOISE_CONFIDENCE = 0.5
 #: the detector's own noise floor (px): what the images of a perfectly repeatable robot show
 DETECTION_FLOOR_PX = 0.03
 #: a cached camera calibration that did not record its virtual TCP's covariance: assume this
@@ -341,7 +342,7 @@ class ImprovedRun(RunBase):
         log.warning("camera moved since its calibration (%s): running the camera steps", summary)
         # from where the run started (the search pose): the camera steps' moves are planned
         # for a cusp in view there, not for wherever the last point left the robot
-        self.move_to(self.start_pose, "back to the start for the camera steps")
+        self._move_in_steps(self.start_pose, "back to the start for the camera steps")
         self.model = None
         self.points = None
         self.machine.fire(CalEvent.CAMERA_MOVED, summary)
@@ -673,6 +674,20 @@ class ImprovedRun(RunBase):
         self.view = min((1, 2), key=lambda v: geometry.rotation_between(
             here, geometry.make_transform(self.model.view_R(v))))     # start in the nearer view
         return self.model
+
+    def _move_in_steps(self, target: np.ndarray, purpose: str) -> None:
+        """A straight move cut into pieces the safety gate's maximum step allows."""
+        limits = self.robot.gate.limits
+        start = self.pose.copy()
+        dist, ang = geometry.pose_distance(start, target)
+        n = max(1, math.ceil(max(dist / (0.9 * limits.max_step_mm),
+                                 ang / (0.9 * limits.max_step_rad))))
+        turn = geometry.matrix_to_rotvec(start[:3, :3].T @ target[:3, :3])
+        for k in range(1, n + 1):
+            t = k / n
+            r = start[:3, :3] @ geometry.rotvec_to_matrix(t * turn)
+            self.move_to(geometry.make_transform(r, start[:3, 3] + t * (target[:3, 3] -
+                                                                        start[:3, 3])), purpose)
 
     def check_camera(self) -> CameraCheck:
         """Does the cached model still predict what the camera sees? With the last point (or
@@ -1034,6 +1049,7 @@ class ImprovedRun(RunBase):
         for t in points:
             obs = list(t.observations)
             r = steps.observation_residuals(obs, m.flange_p_vtcp, m.camera, t.estimate)
+            # weighted: far from the target pixel a residual is mostly the affine model's error
             chi2 += float(np.sum((unit_weights(obs)[:, None] * r) ** 2))
             dof += 2 * len(obs) - 3
         if self.second is not None:
@@ -1042,8 +1058,7 @@ class ImprovedRun(RunBase):
                                             self.second.base_p_anchor)
             chi2 += float(np.sum((unit_weights(obs)[:, None] * r) ** 2))
             dof += 2 * len(obs) - 5           # X and I, less the exact depth-match row
-        # the residuals of one run are few: take the one-sigma upper confidence limit of the
-        # noise they show (70 %), not its most likely value (which understates it in half the runs)
+        # chi2 / the median of chi-square(dof): the run's few residuals give the noise
         seen = math.sqrt(chi2 / identity.chi2_quantile(dof, NOISE_CONFIDENCE)) if dof > 0 else 0.0
         prior = math.hypot(DETECTION_FLOOR_PX, self.params.robot_repeatability_mm *
                            m.scale_px_per_mm)
