@@ -94,6 +94,8 @@ class ProgramRobot(Robot):
     :param move_timeout_s: longest a move may take, from ``MOVE`` to the program's report
     """
 
+    reconnect_on_loss = False  # the program dials in; the listening socket stays open for it
+
     def __init__(self, *, port: int = 5021, bind: str = "127.0.0.1", terminator: str = "CRLF",
                  hold_s: float = 0.2, request_timeout_s: float = 5.0,
                  move_timeout_s: float = 60.0, clock: Clock | None = None,

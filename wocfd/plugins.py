@@ -78,6 +78,10 @@ class Robot(ABC):
     #: How far the reported pose may end from the target before a move counts as failed.
     reach_tolerance_mm: ClassVar[float] = 1.0
     reach_tolerance_rad: ClassVar[float] = math.radians(0.2)
+    #: Whether the daemon closes and reopens the plugin when its connection is lost. False for a
+    #: robot that connects to wocfd (its program dials in): reopening would only drop the
+    #: listening socket, and a program's connection waiting in it.
+    reconnect_on_loss: ClassVar[bool] = True
 
     def __init__(self, *, clock: Clock | None = None, limits: SafetyLimits | None = None,
                  settle_s: float = 0.0):

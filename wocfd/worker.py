@@ -314,7 +314,7 @@ class DeviceWorker:
             return
         fault = getattr(state, "fault", None)
         text = f"fault: {fault.value}" if fault is not None else ""
-        if fault in RECONNECT_FAULTS:
+        if fault in RECONNECT_FAULTS and robot.reconnect_on_loss:
             # Nothing will clear these on the open connection: a lost link, a control program
             # that ended (after an e-stop, a controller restart). Reconnect with back-off; a
             # connect succeeds once the controller is back and the operator has done their part.
