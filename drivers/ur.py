@@ -21,6 +21,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from collections.abc import Callable
 from typing import Any, Literal
 
@@ -57,6 +58,8 @@ _RUNTIME_ERROR_HINT = ("; with no safety stop this is usually a runtime error on
                        "(a target or path out of reach, a singularity: see the pendant)")
 
 #: ur_rtde's accepted moveL ranges (m/s, m/s^2)
+#: how long a refused command waits for the fault behind it to show in the state stream
+REFUSAL_SETTLE_S = 0.2
 UR_SPEED_MAX_M_S = 3.0
 UR_ACCEL_MAX_M_S2 = 150.0
 
@@ -540,8 +543,14 @@ class UrRobot(Robot):
 
     def _raise_refusal(self, what: str) -> None:
         """Raise the fault behind a command the library reported as failed; returns when the
-        robot shows none (the command's own answer was no)."""
+        robot shows none within :data:`REFUSAL_SETTLE_S` (the command's own answer was no)."""
+        # The refusal arrives on the command channel; the stop behind it (a halted program)
+        # reaches the 500 Hz state stream a few samples later.
+        deadline = time.monotonic() + REFUSAL_SETTLE_S
         st = self._read_state()
+        while st.fault is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+            st = self._read_state()
         if st.fault == RobotFault.CONNECTION_LOST:
             raise ConnectionLostError(f"UR {self.host}: {what}: {st.detail}")
         if st.fault is not None:
