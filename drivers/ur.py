@@ -57,9 +57,10 @@ _PROTECTIVE, _SAFEGUARD, _SYS_ESTOP, _ROBOT_ESTOP, _ESTOP, _VIOLATION, _FAULT = 
 _RUNTIME_ERROR_HINT = ("; with no safety stop this is usually a runtime error on the robot "
                        "(a target or path out of reach, a singularity: see the pendant)")
 
-#: ur_rtde's accepted moveL ranges (m/s, m/s^2)
 #: how long a refused command waits for the fault behind it to show in the state stream
 REFUSAL_SETTLE_S = 0.2
+
+#: ur_rtde's accepted moveL ranges (m/s, m/s^2)
 UR_SPEED_MAX_M_S = 3.0
 UR_ACCEL_MAX_M_S2 = 150.0
 
