@@ -62,6 +62,11 @@ class SimRobot(Robot):
     def _stop(self) -> None:
         pass   # in-process moves complete atomically in world time
 
+    def run_started(self, wobj: int) -> None:
+        """Every run after the first in this world starts after the mount moved as the scene
+        says (``camera.drift_per_run``, ``camera.bumps``)."""
+        self.__world.start_run()
+
 
 class SimCamera(Camera):
     """The simulated camera of world ``world``: renders the view from the robot's actual pose.

@@ -33,7 +33,8 @@ from wocfd.typed import coerce
 SCENE_VERSION = 2
 #: keys that need ``wocfd_scene: 2`` (dotted, as in the file)
 VERSION_2_KEYS = ("camera.k2", "camera.p1", "camera.p2", "camera.focus_mm",
-                  "camera.blur_per_mm_defocus", "camera.drift_per_run", "robot.kinematic_error",
+                  "camera.blur_per_mm_defocus", "camera.drift_per_run", "camera.bumps",
+                  "robot.kinematic_error",
                   "robot.settle_vibration", "lighting", "work_object.background",
                   "work_object.clutter", "work_object.feature_style", "evaluation")
 BACKGROUNDS = ("none", "noise", "machined")
@@ -49,12 +50,23 @@ def _frozen_array(value, shape) -> np.ndarray:
     return a
 
 
+@dataclass(frozen=True)
+class MountBump:
+    """The camera mount moves by exactly this at the start of run ``run`` (2 = the second run in
+    a world): ``xyz_mm`` along the flange axes, ``rpy_rad`` about the camera's own axes."""
+
+    run: int
+    xyz_mm: tuple[float, float, float]
+    rpy_rad: tuple[float, float, float]
+
+
 @dataclass(frozen=True, eq=False, kw_only=True)
 class SceneCamera:
     """The true camera: pinhole with OpenCV's radial (k1, k2) and tangential (p1, p2) terms,
     mounted at ``flange_T_camera`` (OpenCV axes: x right, y down, z along the view).
     ``cx``/``cy`` None = the image centre. ``focus_mm`` None = no defocus blur;
-    ``drift_xyz_mm``/``drift_rpy_rad`` bound the mount's move between two runs."""
+    ``drift_xyz_mm``/``drift_rpy_rad`` bound the mount's move between two runs; ``bumps``
+    move it by exact amounts at given runs."""
 
     resolution: tuple[int, int]
     fx: float
@@ -72,6 +84,7 @@ class SceneCamera:
     blur_per_mm_defocus: float = 0.0
     drift_xyz_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
     drift_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    bumps: tuple[MountBump, ...] = ()
 
     def __post_init__(self):
         w, h = self.resolution
@@ -410,7 +423,7 @@ def _refuse_version_2_keys(mapping: dict, f: str) -> None:
 def _camera(value: Any, f: str) -> SceneCamera:
     b = _block(value, f, "camera", required=("resolution", "fx", "fy", "flange_T_camera"),
                optional=("cx", "cy", "k1", "k2", "p1", "p2", "blur_px", "grey_noise",
-                         "focus_mm", "blur_per_mm_defocus", "drift_per_run"))
+                         "focus_mm", "blur_per_mm_defocus", "drift_per_run", "bumps"))
     w, h = coerce(b["resolution"], tuple[int, int], file=f, key="camera.resolution")
     if w <= 0 or h <= 0:
         raise ConfigError(f, "camera.resolution", f"must be two positive widths, got {[w, h]}")
@@ -431,8 +444,33 @@ def _camera(value: Any, f: str) -> SceneCamera:
         out["drift_xyz_mm"] = _triple(d.get("xyz_mm", 0.0), f, f"{key}.xyz_mm")
         out["drift_rpy_rad"] = tuple(math.radians(v) for v in
                                      _triple(d.get("rpy_deg", 0.0), f, f"{key}.rpy_deg"))
+    if "bumps" in b:
+        out["bumps"] = _bumps(b["bumps"], f, "camera.bumps")
     out["flange_T_camera"] = _pose(b["flange_T_camera"], f, "camera.flange_T_camera")
     return SceneCamera(**out)
+
+
+def _bumps(value: Any, f: str, key: str) -> tuple[MountBump, ...]:
+    """``[{run: N, xyz_mm: [x, y, z], rpy_deg: [r, p, y]}, ...]``, N >= 2, each run once."""
+    if not isinstance(value, list):
+        raise ConfigError(f, key, f"must be a list of bumps, got {_kind(value)}")
+    out: list[MountBump] = []
+    for i, item in enumerate(value):
+        where = f"{key}[{i}]"
+        b = _block(item, f, where, required=("run",), optional=("xyz_mm", "rpy_deg"))
+        run = coerce(b["run"], int, file=f, key=f"{where}.run")
+        if run < 2:
+            raise ConfigError(f, f"{where}.run", f"must be 2 or more (run 1 starts on the "
+                              f"scene's mount), got {run}")
+        if any(bump.run == run for bump in out):
+            raise ConfigError(f, f"{where}.run", f"run {run} has a bump already")
+        xyz = coerce(b.get("xyz_mm", [0.0, 0.0, 0.0]), tuple[float, float, float], file=f,
+                     key=f"{where}.xyz_mm")
+        rpy = coerce(b.get("rpy_deg", [0.0, 0.0, 0.0]), tuple[float, float, float], file=f,
+                     key=f"{where}.rpy_deg")
+        out.append(MountBump(run, tuple(float(v) for v in xyz),
+                             tuple(math.radians(v) for v in rpy)))
+    return tuple(out)
 
 
 def _triple(value: Any, f: str, key: str) -> tuple[float, float, float]:
@@ -724,6 +762,10 @@ def version_2_mapping(scene: Scene) -> dict[str, dict[str, Any]]:
         out["camera"]["drift_per_run"] = {
             "xyz_mm": [float(v) for v in cam.drift_xyz_mm],
             "rpy_deg": [math.degrees(v) for v in cam.drift_rpy_rad]}
+    if cam.bumps:
+        out["camera"]["bumps"] = [{"run": b.run, "xyz_mm": list(b.xyz_mm),
+                                   "rpy_deg": [math.degrees(v) for v in b.rpy_rad]}
+                                  for b in cam.bumps]
     ke = rob.kinematic_error
     if ke is not None:
         if ke.dh_delta is not None:

@@ -28,7 +28,9 @@ draws exactly what it drew before:
   direction, ``A exp(-t/decay) sin(2 pi f t + phase)``, ``t`` from the stop; an image taken
   ``settle_s`` later sees what is left of it;
 - mount drift: :meth:`SimWorld.next_run` moves the camera on its mount by up to
-  ``drift_per_run`` (uniform per axis), a random walk over the runs of one world;
+  ``drift_per_run`` (uniform per axis), a random walk over the runs of one world, and by the
+  scene's exact ``bumps``; :meth:`SimWorld.start_run` (called by the sim robot plugin when the
+  daemon or the command line starts a run) calls it for every run after the first;
 - the tool-point error (:meth:`SimWorld.tool_point_report`): where a tool commanded through a
   frame really lands.
 """
@@ -219,7 +221,8 @@ class SimWorld:
         self._lock = threading.RLock()
         self._render_lock = threading.Lock()
         self._renderer = None
-        self.runs = 1
+        self.runs = 1             # the run the mount is set up for (next_run counts on)
+        self.runs_started = 0     # runs begun through start_run
         self._flange_T_camera = np.array(scene.camera.flange_T_camera, dtype=float)
         start = np.array(scene.robot.start, dtype=float)
         self._commanded = start
@@ -402,21 +405,36 @@ class SimWorld:
         return image
 
     # runs
+    def start_run(self) -> None:
+        """A calibration run begins (the sim plugins' :meth:`~wocfd.plugins.Robot.run_started`):
+        the first in this world starts on the scene's mount, every later one after
+        :meth:`next_run` moved it."""
+        with self._lock:
+            later = self.runs_started > 0
+            self.runs_started += 1
+        if later:
+            self.next_run()
+
     def next_run(self) -> None:
         """A new calibration run begins in this world: the camera mount moves by up to
         ``camera.drift_per_run`` (uniform per axis; translation in the flange frame, rotation
-        about the camera's own axes). Benchmarks and tests call it between runs."""
+        about the camera's own axes), then by the scene's ``camera.bumps`` for this run."""
         cam = self.scene.camera
         with self._lock:
             self.runs += 1
-            if not cam.drifts:
-                return
-            dt = self._drift_rng.uniform(-1.0, 1.0, 3) * np.array(cam.drift_xyz_mm)
-            dr = self._drift_rng.uniform(-1.0, 1.0, 3) * np.array(cam.drift_rpy_rad)
-            step = geometry.make_transform(geometry.rpy_to_matrix(*dr))
-            moved = self._flange_T_camera @ step
-            moved[:3, 3] += dt
-            self._flange_T_camera = moved
+            if cam.drifts:
+                dt = self._drift_rng.uniform(-1.0, 1.0, 3) * np.array(cam.drift_xyz_mm)
+                dr = self._drift_rng.uniform(-1.0, 1.0, 3) * np.array(cam.drift_rpy_rad)
+                self._move_mount(dt, dr)
+            for bump in cam.bumps:
+                if bump.run == self.runs:
+                    self._move_mount(np.array(bump.xyz_mm), np.array(bump.rpy_rad))
+
+    def _move_mount(self, dt: np.ndarray, dr: np.ndarray) -> None:
+        step = geometry.make_transform(geometry.rpy_to_matrix(*dr))
+        moved = self._flange_T_camera @ step
+        moved[:3, 3] += dt
+        self._flange_T_camera = moved
 
     def vibration_offset(self, t: float | None = None) -> np.ndarray:
         """The flange's displacement (mm, base frame) by the settle vibration ``t`` s after the

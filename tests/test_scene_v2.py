@@ -16,7 +16,8 @@ from wocfd.errors import ConfigError
 from wocfd.sim import kinematics
 from wocfd.sim.random_scenes import realistic_scene, write_scene
 from wocfd.sim.scene import (VERSION_2_KEYS, load_scene, parse_scene, scene_to_mapping)
-from wocfd.sim.world import SimWorld
+from wocfd.sim.plugins import SimRobot
+from wocfd.sim.world import SimWorld, create_world
 
 SCENES = Path(resources.files("wocfd.sim")) / "scenes"
 
@@ -119,6 +120,9 @@ def test_the_realistic_example_and_a_realistic_random_scene_round_trip(tmp_path)
      "robot.settle_vibration.decay_s", "missing"),
     ("camera", {"focus_mm": 0}, "camera.focus_mm", "positive"),
     ("camera", {"drift_per_run": {"xyz_mm": [1, 2]}}, "camera.drift_per_run.xyz_mm", "3"),
+    ("camera", {"bumps": [{"run": 1, "xyz_mm": [0.1, 0, 0]}]}, "camera.bumps[0].run", "2 or more"),
+    ("camera", {"bumps": [{"run": 2}, {"run": 2}]}, "camera.bumps[1].run", "already"),
+    ("camera", {"bumps": {"run": 2}}, "camera.bumps", "list"),
     ("lighting", {"gain": [1.2, 0.8]}, "lighting.gain", "lo <= hi"),
     ("lighting", {"vignetting": 1.5}, "lighting.vignetting", "below 1"),
     ("lighting", {"specular": {"spots": 2}}, "lighting.specular.spots", "unknown key"),
@@ -228,6 +232,43 @@ def test_the_mount_drifts_between_runs_within_its_bounds():
     steady = SimWorld(scene_with())
     steady.next_run()
     assert np.array_equal(steady.truth.flange_T_camera, steady.scene.camera.flange_T_camera)
+
+
+def test_runs_started_through_the_robot_plugin_move_the_mount_from_the_second_on():
+    bump = {"run": 2, "xyz_mm": [0.1, 0.0, -0.05], "rpy_deg": [0.0, 0.1, 0.0]}
+    world = create_world("bumped", scene_with(camera={"bumps": [bump]}))
+    robot = SimRobot(world="bumped")
+    mount = world.truth.flange_T_camera
+    robot.run_started(1)                                  # run 1: the scene's mount
+    assert np.array_equal(world.truth.flange_T_camera, mount)
+    robot.run_started(1)                                  # run 2: exactly the bump
+    want = mount @ geometry.make_transform(geometry.rpy_to_matrix(0.0, math.radians(0.1), 0.0))
+    want[:3, 3] += [0.1, 0.0, -0.05]
+    np.testing.assert_allclose(world.truth.flange_T_camera, want, atol=1e-12)
+    robot.run_started(1)                                  # run 3: no bump, no drift
+    np.testing.assert_allclose(world.truth.flange_T_camera, want, atol=1e-12)
+    # drift and bump together: the drift draws what next_run always drew, then the bump
+    drift = {"drift_per_run": {"xyz_mm": 0.02, "rpy_deg": 0.01}}
+    both = create_world("both", scene_with(camera={**drift, "bumps": [bump]}))
+    only_drift = SimWorld(scene_with(camera=drift))
+    SimRobot(world="both").run_started(1)
+    SimRobot(world="both").run_started(1)
+    only_drift.next_run()
+    step = geometry.invert(only_drift.truth.flange_T_camera) @ both.truth.flange_T_camera
+    assert math.degrees(geometry.rotation_angle(step[:3, :3])) == pytest.approx(0.1, abs=0.02)
+
+
+def test_runs_started_in_a_world_without_drift_change_nothing_bit_for_bit():
+    started, plain = create_world("started", scene_with()), SimWorld(scene_with())
+    robot = SimRobot(world="started")
+    for world in (started, plain):
+        if world is started:
+            for _ in range(3):
+                robot.run_started(1)
+        world.execute(world.plan_move(moved(world.reported_pose(), 6.0)))
+    assert np.array_equal(started.truth.flange_T_camera, plain.truth.flange_T_camera)
+    assert np.array_equal(started.truth.base_T_flange, plain.truth.base_T_flange)
+    assert np.array_equal(started.render(), plain.render())
 
 
 # --- the tool-point error --------------------------------------------------------------------

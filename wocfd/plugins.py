@@ -170,6 +170,12 @@ class Robot(ABC):
         if self._connected:
             self._stop()
 
+    def run_started(self, wobj: int) -> None:
+        """A calibration run (CAL or VERIFY) of work object ``wobj`` begins, before its first
+        move. Nothing by default; a simulated cell advances its world here (the mount may
+        drift between runs)."""
+        return None
+
     def _require_connected(self) -> None:
         if not self._connected:
             raise DriverOperationError(f"{type(self).__name__} is not connected")

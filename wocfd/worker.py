@@ -458,6 +458,7 @@ class DeviceWorker:
         if job.abort.is_set():
             raise CalibrationAborted("START", job.abort_reason or "aborted")
         observer.audit.note("replay", replay_inputs(spec, config.calibration, cached))
+        self.robot.run_started(job.wobj)
         result = calibrate(RecordingRobot(self.robot, observer.audit), self.camera, spec,
                            config.calibration, camera_calibration=cached, observer=observer,
                            abort=job.abort,

@@ -76,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
     robot.connect()
     camera.open()
     try:
+        robot.run_started(wobj.id)
         result, interrupted = _calibrate_stoppable(robot, camera, wobj, params, observer)
     except CalibrationError as err:
         print(f"wocfd calibrate: failed in {err}", file=sys.stderr)
