@@ -13,6 +13,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 from ..config import DEFAULT_PATH, Config, check_config, load_config
 from ..errors import ConfigError, StoreError
 from ..logs import setup_logging
@@ -81,13 +83,17 @@ def run_check_config(args: argparse.Namespace) -> int:
 
 def sim_config(scene_path: str | None, state_dir: Path) -> Config:
     """A config for a simulated cell: robot and camera are the sim plugins on one world made
-    from the scene (in the device worker); the scene's work object is work object 1."""
+    from the scene (in the device worker); the scene's work object is work object 1, its
+    search pose the scene's start pose."""
     from ..sim.scene import default_scene, load_scene
     scene = load_scene(scene_path) if scene_path else default_scene()
     block = {"driver": "sim", "world": "serve"}
     if scene_path:
         block["scene"] = str(Path(scene.source).resolve())   # the worker's directory may differ
-    spec = scene.work_object_spec(id=1)
+    # The taught search pose of a real cell: every run starts there (as a cell program brings
+    # the robot home first), not wherever the last run's camera check left it.
+    spec = dataclasses.replace(scene.work_object_spec(id=1),
+                               search_pose=np.array(scene.robot.start))
     return Config(source=f"--sim {scene_path or '(default scene)'}", robot=dict(block),
                   camera=dict(block), work_objects={spec.id: spec}, state_dir=state_dir)
 
