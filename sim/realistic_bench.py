@@ -18,12 +18,15 @@ coordinates can match it, which is why the tool-point error is scored against th
 
 from __future__ import annotations
 
+import logging
 import math
 import re
 import time
 import traceback
 
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 #: a result whose tool lands this much further from a point than through the true frame is wrong
 WRONG_MM = 0.25
@@ -67,10 +70,11 @@ def run_scene(seed: int, method: str = "improved",
         for run in RUNS:
             spec = scene.work_object_spec()
             if run != RUNS[0]:
-                world.next_run()
                 # a cell program starts every calibration from its search pose, not from
-                # wherever the last run stopped
+                # wherever the last run stopped, and brings the robot there on its own path
+                go_home(robot, np.array(scene.robot.start))
                 spec = dataclasses.replace(spec, search_pose=np.array(scene.robot.start))
+            robot.run_started(spec.id)   # the mount drifts before every run after the first
             row = {"seed": seed, "method": method, "run": run}
             cpu = _VisionCpu(seams)
             try:
@@ -94,6 +98,26 @@ def run_scene(seed: int, method: str = "improved",
     finally:
         drop_world(name)
     return out
+
+
+def go_home(robot, home: np.ndarray) -> None:
+    """What a cell program does between two calibrations: bring the robot back to its home
+    (the search pose) in straight pieces that each pass the same safety gate (a refused run,
+    or one that ended at view 2, may have left it further away than one step allows). When
+    the way is out of reach the robot stays where it is: the calibration then says why."""
+    from wocfd import geometry
+    from wocfd.errors import WocfdError
+
+    start = robot.flange_pose()
+    limits = robot.gate.limits
+    dist, ang = geometry.pose_distance(start, home)
+    n = max(1, math.ceil(max(dist / (0.9 * limits.max_step_mm),
+                             ang / (0.9 * limits.max_step_rad))))
+    try:
+        for k in range(1, n + 1):
+            robot.move_linear(geometry.interpolate_pose(start, home, k / n))
+    except WocfdError as err:
+        log.info("the way home is blocked (%s); run 2 starts from here", err)
 
 
 class _VisionCpu:

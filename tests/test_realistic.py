@@ -5,6 +5,8 @@ frame. Few runs: each costs seconds."""
 from importlib import resources
 from pathlib import Path
 
+import numpy as np
+
 from wocfd.calibration.engine import calibrate
 from wocfd.errors import CalibrationError
 from wocfd.sim.plugins import SimCamera, SimRobot
@@ -61,3 +63,22 @@ def test_the_benchmark_table_counts_outcomes_and_names_causes():
     assert "run 1, refused, 1 x POINTS: feature lost while looking for point origin: N off (2)" \
         in table
     assert "run 2, wrong, 1 x tool-point excess N (2)" in table
+
+
+def test_between_runs_the_bench_brings_the_robot_home_in_steps_the_gate_allows():
+    from wocfd.safety import SafetyLimits
+    from wocfd.sim.realistic_bench import go_home
+
+    scene = load_scene(REALISTIC)
+    world = create_world("home", scene)
+    robot = SimRobot(world="home", limits=SafetyLimits(max_step_mm=40.0))
+    robot.connect()
+    home = world.reported_pose()
+    away = home.copy()
+    for _ in range(3):                                 # 105 mm away, more than one step
+        away[:3, 3] += [35.0, 0.0, 0.0]
+        robot.move_linear(away)
+    moves = world.moves
+    go_home(robot, home)
+    assert world.moves - moves == 3                    # 105 mm in pieces of at most 36 mm
+    np.testing.assert_allclose(world.reported_pose(), home, atol=1e-9)
