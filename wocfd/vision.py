@@ -145,8 +145,9 @@ def find_cusp(image: np.ndarray, predicted: Sequence[float] | None = None,
     """The intended cusp: the one nearest ``predicted`` (u, v) px and within ``gate_px`` of it,
     or without a prediction the one nearest the image centre.
 
-    With a prediction only a region around it is searched first (fast); the whole image is
-    searched when that finds nothing acceptable, to say how far the nearest cusp was.
+    With a prediction only a region around it is searched first (fast: its seeds are refined
+    nearest first, and only until none left can be nearer); the whole image is searched when
+    that finds nothing acceptable, to say how far the nearest cusp was.
 
     :raises VisionError: no cusp in the image, or none within the gate.
     """
@@ -167,8 +168,7 @@ def find_cusp(image: np.ndarray, predicted: Sequence[float] | None = None,
     half = search + _ROI_LEG_MARGIN_PX
     roi = (int(math.floor(pu - half)), int(math.floor(pv - half)),
            int(2 * half) + 1, int(2 * half) + 1)
-    found = detect_cusps(grey, roi)
-    best = min(found, key=lambda d: d.distance_to((pu, pv)), default=None)
+    best = _nearest(grey, np.array([pu, pv]), roi)
     if best is not None and best.distance_to((pu, pv)) <= search:
         return best
     everywhere = detect_cusps(grey)
@@ -186,24 +186,36 @@ def find_cusp(image: np.ndarray, predicted: Sequence[float] | None = None,
 
 
 def _nearest_to_centre(grey: np.ndarray) -> Detection | None:
-    """The cusp nearest the image centre, as :func:`detect_cusps` would find it, refining the
-    coarse seeds nearest first and stopping once no seed left can be nearer (a refined vertex
-    lies within a few px of its seed): one refinement instead of one per cusp in view."""
+    """The cusp nearest the image centre, as :func:`detect_cusps` would find it."""
     height, width = grey.shape
-    centre = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
-    seeds = sorted(_coarse_seeds(grey, 0, 0, width, height),
-                   key=lambda seed: float(np.linalg.norm(seed.vertex - centre)))
+    return _nearest(grey, np.array([(width - 1) / 2.0, (height - 1) / 2.0]))
+
+
+def _nearest(grey: np.ndarray, point: np.ndarray,
+             roi: Sequence[int] | None = None) -> Detection | None:
+    """The cusp nearest ``point`` whose vertex lies in ``roi``, as the nearest of
+    :func:`detect_cusps` would be, refining the coarse seeds nearest first and stopping once
+    no seed left can be nearer (a refined vertex lies within a few px of its seed: ``_refine``
+    rejects a larger shift): one refinement instead of one per cusp in the region."""
+    height, width = grey.shape
+    x0, y0, x1, y1 = _clip_roi(roi, width, height)
+    if x1 - x0 < 16 or y1 - y0 < 16:
+        return None
+    seeds = sorted(_coarse_seeds(grey, x0, y0, x1, y1),
+                   key=lambda seed: float(np.linalg.norm(seed.vertex - point)))
     best: Detection | None = None
     for seed in seeds:
-        slack = 2.0 * seed.factor + _SEED_SLACK_PX
+        slack = max(2.0 * seed.factor + _SEED_SLACK_PX, 3.0 * seed.factor + 4.0)
         if best is not None and \
-                np.linalg.norm(seed.vertex - centre) - slack > best.distance_to(centre):
+                np.linalg.norm(seed.vertex - point) - slack > best.distance_to(point):
             break
         try:
             d = _refine(grey, seed)
         except _Rejected:
             continue
-        if best is None or d.distance_to(centre) < best.distance_to(centre):
+        if not (x0 <= d.u < x1 and y0 <= d.v < y1):
+            continue
+        if best is None or d.distance_to(point) < best.distance_to(point):
             best = d
     return best
 
@@ -719,7 +731,9 @@ def _fit_one_leg(profiles, t, s, bend, vertex, direction, normal, follow, trunca
     contrast = light - dark
     if contrast < MIN_CONTRAST:
         raise _Rejected(f"leg {k}: edge contrast {contrast:.0f}")
-    offsets, slopes, valid = _crossings(profiles, t, _local_mid(profiles), contrast)
+    first, last = profiles[:, :3].sum(axis=1), profiles[:, -3:].sum(axis=1)
+    offsets, slopes, valid = _crossings(profiles, t, _local_mid(first, last), first - last,
+                                        contrast)
     if follow is not None:
         valid &= (np.abs(offsets)
                   <= follow.tolerance + 0.01 * np.maximum(s - follow.known, 0.0))
@@ -751,32 +765,37 @@ def _robust_parabola(a: np.ndarray, r: np.ndarray):
     """
     mid, scale = (a.max() + a.min()) / 2.0, max((a.max() - a.min()) / 2.0, 1.0)
     x = (a - mid) / scale                             # -1 .. 1, for a well-conditioned solve
-    basis = np.column_stack([np.ones_like(x), x, x * x])
+    x2 = x * x
+    # Each point's terms of the normal equations: one product with the mask per iteration
+    # gives them all (sums of 1, x .. x^4 and of r, x r, x^2 r over the points used).
+    terms = np.stack([np.ones_like(x), x, x2, x2 * x, x2 * x2, r, x * r, x2 * r])
     used = np.ones(len(a), bool)
     for _ in range(4):
-        if used.sum() < _MIN_STATIONS:
+        if np.count_nonzero(used) < _MIN_STATIONS:
             raise _Rejected("too few edge points on a curve")
-        b = basis[used]
-        normal_matrix = b.T @ b
-        coef = np.linalg.solve(normal_matrix, b.T @ r[used])
-        distance = np.abs(r - basis @ coef)
+        s0, s1, s2, s3, s4, t0, t1, t2 = terms @ used.astype(float)
+        normal_matrix = np.array([[s0, s1, s2], [s1, s2, s3], [s2, s3, s4]])
+        coef = np.linalg.solve(normal_matrix, np.array([t0, t1, t2]))
+        residual = r - (coef[0] + coef[1] * x + coef[2] * x2)
+        distance = np.abs(residual)
         spread = 1.4826 * _median(distance[used])
         new_used = distance <= max(3.5 * spread, 0.02)
         if (new_used == used).all():
             break
         used = new_used
-    residual = (r - basis @ coef)[used]
+    residual = residual[used]
     rms = math.sqrt(float(residual @ residual) / max(len(residual) - 3, 1))
     # The naive standard error is too small: neighbouring stations share pixels and the
     # leg's extent moves with the noise. Measured on rendered legs (blur 2, noise 5): the
     # curvature term scatters 2.4 times more than the naive error says.
-    k2_error = (_CURVATURE_ERROR_INFLATION * rms
-                * math.sqrt(float(np.linalg.inv(normal_matrix)[2, 2])))
+    inverse_22 = (s0 * s2 - s1 * s1) / float(np.linalg.det(normal_matrix))
+    k2_error = _CURVATURE_ERROR_INFLATION * rms * math.sqrt(inverse_22)
     if abs(coef[2]) < max(_MIN_SAGITTA_PX, 3.0 * k2_error):
-        b = basis[used, :2]
-        coef = np.append(np.linalg.solve(b.T @ b, b.T @ r[used]), 0.0)
-        distance = np.abs(r - basis @ coef)
-        rms = math.sqrt(float(distance[used] @ distance[used]) / max(int(used.sum()) - 2, 1))
+        s0, s1, s2, _, _, t0, t1, _ = terms @ used.astype(float)
+        line = np.linalg.solve(np.array([[s0, s1], [s1, s2]]), np.array([t0, t1]))
+        coef = np.append(line, 0.0)
+        distance = np.abs(r - (line[0] + line[1] * x))[used]
+        rms = math.sqrt(float(distance @ distance) / max(int(np.count_nonzero(used)) - 2, 1))
     k0, k1, k2 = (float(c) for c in coef)
     c2 = k2 / scale ** 2
     c1 = k1 / scale - 2.0 * k2 * mid / scale ** 2
@@ -800,24 +819,25 @@ def _end_of_run(ok: np.ndarray, misses: int = 3) -> int:
     return len(ok) if len(hits) == 0 else int(good[0] + hits[0])
 
 
-def _local_mid(profiles: np.ndarray) -> np.ndarray:
-    """Per profile, the grey level halfway between its own light and dark ends, averaged over
-    ``_MID_WINDOW`` neighbouring stations: under uneven light (a gradient, vignetting, a
-    reflection next to the leg) the edge is where the local levels cross, not a global one."""
-    ends = (profiles[:, :3].mean(axis=1) + profiles[:, -3:].mean(axis=1)) / 2.0
+def _local_mid(first: np.ndarray, last: np.ndarray) -> np.ndarray:
+    """Per profile, the grey level halfway between its own light and dark ends (``first``,
+    ``last``: the sums of its first and last three samples), averaged over ``_MID_WINDOW``
+    neighbouring stations: under uneven light (a gradient, vignetting, a reflection next to
+    the leg) the edge is where the local levels cross, not a global one."""
+    ends = (first + last) / 6.0
     n = min(_MID_WINDOW, len(ends))
     if n < 2:
         return ends.astype(np.float32)
-    kernel = np.ones(n) / n
-    padded = np.pad(ends, (n // 2, n - 1 - n // 2), mode="edge")
-    return np.convolve(padded, kernel, mode="valid").astype(np.float32)
+    padded = np.concatenate((np.repeat(ends[:1], n // 2), ends,
+                             np.repeat(ends[-1:], n - 1 - n // 2)))
+    return np.convolve(padded, np.full(n, 1.0 / n), mode="valid").astype(np.float32)
 
 
-def _crossings(profiles: np.ndarray, t: np.ndarray, mid, contrast: float):
-    """Per profile: offset of the downward crossing of ``mid`` (one level, or one per
-    profile) nearest the profile's centre (linear between samples), the slope there, and
-    whether the profile is a clean edge."""
-    mid = np.broadcast_to(np.asarray(mid, dtype=np.float32), (len(profiles),))
+def _crossings(profiles: np.ndarray, t: np.ndarray, mid: np.ndarray, ends: np.ndarray,
+               contrast: float):
+    """Per profile: offset of the downward crossing of its level ``mid`` nearest the
+    profile's centre (linear between samples), the slope there, and whether the profile is a
+    clean edge (``ends``: its first three samples' sum minus its last three's)."""
     above = profiles >= mid[:, None]
     down = above[:, :-1] & ~above[:, 1:]
     # Among several crossings (only possible inside the blurred step) take the central one.
@@ -828,7 +848,6 @@ def _crossings(profiles: np.ndarray, t: np.ndarray, mid, contrast: float):
     drop = p0 - p1
     with np.errstate(divide="ignore", invalid="ignore"):
         offsets = t[pick] + (p0 - mid) / drop * _STEP_PX
-    ends = profiles[:, :3].sum(axis=1) - profiles[:, -3:].sum(axis=1)
     valid = (down[rows, pick] & (ends > 1.8 * contrast) & (drop > 0)
              & (np.abs(offsets) < t[-1] - 1.0))
     return offsets, drop / _STEP_PX, valid
