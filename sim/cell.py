@@ -9,6 +9,11 @@ or ``itri7a6``) and the camera's view as an MJPEG stream, so that ``wocfd calibr
 Emulators plug in through :data:`EMULATORS`: a kind maps to ``module:function`` and a default
 port; the function is called as ``start(world, host, port, options)`` and returns a handle with
 ``close()`` (and ``describe()`` for the start-up line). Ctrl-C or SIGTERM stops it cleanly.
+
+A controller cannot tell when wocfd starts a calibration, so the world here cannot either:
+SIGUSR1 says a new run begins (``kill -USR1 PID`` between two runs), and the camera mount moves
+as the scene says (``camera.drift_per_run``, ``camera.bumps``; docs/scenes.md), with one line
+saying by how much.
 """
 
 from __future__ import annotations
@@ -16,12 +21,14 @@ from __future__ import annotations
 import argparse
 import importlib
 import ipaddress
+import math
 import signal
 import sys
 import threading
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import yaml
 
 from wocfd.errors import ConfigError
@@ -132,6 +139,7 @@ def run(args) -> int:
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT,
                                                                       signal.SIGTERM)}
+    previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, lambda *_: new_run(world))
     handles: list[Any] = []
     try:
         emulator = start_emulator(args.kind, world, host, args.port, options)
@@ -152,6 +160,18 @@ def run(args) -> int:
         for s, handler in previous.items():
             signal.signal(s, handler)
     return 0
+
+
+def new_run(world: Any) -> None:
+    """SIGUSR1: a new calibration run begins; the mount moves as the scene says."""
+    from wocfd import geometry
+
+    before = world.truth.flange_T_camera
+    world.next_run()
+    step = geometry.invert(before) @ world.truth.flange_T_camera
+    print(f"sim-cell: run {world.runs}: the camera mount moved "
+          f"{float(np.linalg.norm(step[:3, 3])):.3f} mm, "
+          f"{math.degrees(geometry.rotation_angle(step[:3, :3])):.3f} deg", flush=True)
 
 
 class SimCellProcess:

@@ -111,3 +111,28 @@ def test_the_example_config_calibrates_through_the_sim_cell(tmp_path):
     assert np.allclose(result["pose"]["xyz"], truth, atol=0.2)
     # at --time-scale 10 the robot's own time is not what this PC's clock saw: say which
     assert result["stats"]["robot_time_clock"] == "wall"
+
+
+def test_sigusr1_starts_a_new_run_and_the_mount_moves_as_the_scene_says(tmp_path):
+    import time
+
+    import yaml
+
+    from wocfd.sim.scene import load_scene, scene_to_mapping
+
+    mapping = scene_to_mapping(load_scene(SCENE))
+    mapping["wocfd_scene"] = 2
+    mapping["camera"]["bumps"] = [{"run": 3, "xyz_mm": [0.0, 0.1, 0.0],
+                                   "rpy_deg": [0.0, 0.0, 0.1]}]
+    scene = tmp_path / "bumped.yaml"
+    scene.write_text(yaml.safe_dump(mapping))
+    sim = SimCell("modbus", "--scene", str(scene), "--host", "127.0.0.26", "--no-stream")
+    try:
+        for _ in range(2):
+            sim.proc.send_signal(signal.SIGUSR1)
+            time.sleep(0.5)
+    finally:
+        code = sim.stop()
+    assert code == 0
+    assert "sim-cell: run 2: the camera mount moved 0.000 mm, 0.000 deg" in sim.rest
+    assert "sim-cell: run 3: the camera mount moved 0.100 mm, 0.100 deg" in sim.rest
