@@ -243,6 +243,19 @@ def test_watchdog_interval_is_half_of_watchdog_usec_for_this_process():
     assert watchdog_interval_s({"WATCHDOG_USEC": "soon"}) is None
 
 
+def test_status_line_keeps_the_port_after_long_reasons():
+    from wocfd.daemon import STATUS_PART_CHARS, status_text
+    reason = "robot not ready: cannot connect to " + ", ".join(f"127.0.0.{i}:30004"
+                                                              for i in range(2, 40))
+    text = status_text([reason, "camera not ready: /dev/video0: no such device"],
+                       "port 127.0.0.1:5020")
+    parts = text.split("; ")
+    assert parts[0].startswith("robot not ready: cannot connect to 127.0.0.2")
+    assert parts[0].endswith("...") and len(parts[0]) == STATUS_PART_CHARS
+    assert parts[1:] == ["camera not ready: /dev/video0: no such device", "port 127.0.0.1:5020"]
+    assert status_text(["idle"], None) == "idle"
+
+
 def test_log_lines_carry_journal_priorities_under_systemd(monkeypatch, capsys):
     import logging
     from wocfd.logs import setup_logging

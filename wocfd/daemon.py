@@ -65,6 +65,18 @@ def sd_notify(message: str, environ: dict[str, str] | None = None) -> bool:
         return False
 
 
+#: one part of the STATUS= line (a device's reason can be a long path or address list; the log
+#: has it whole) is cut to this many characters, so the parts after it still show
+STATUS_PART_CHARS = 120
+
+
+def status_text(parts: list[str], port: str | None) -> str:
+    """The STATUS= line: each part cut to :data:`STATUS_PART_CHARS`, the port always last."""
+    short = [p if len(p) <= STATUS_PART_CHARS else p[:STATUS_PART_CHARS - 3] + "..."
+             for p in parts]
+    return "; ".join(short + ([port] if port else []))
+
+
 def watchdog_interval_s(environ: dict[str, str] | None = None) -> float | None:
     """Half of ``WatchdogSec=`` (systemd passes ``WATCHDOG_USEC``), or None when not asked."""
     env = os.environ if environ is None else environ
@@ -503,10 +515,11 @@ class Daemon:
             else:
                 parts.append(f"idle; last {last.verb} of work object {last.wobj} failed "
                              f"({last.code})")
+        port = None
         if self.server is not None and self.server.listening:
-            host, port = self.server.address
-            parts.append(f"port {host}:{port}")
-        return "; ".join(parts)[:200]
+            host, number = self.server.address
+            port = f"port {host}:{number}"
+        return status_text(parts, port)
 
     def _update_status(self) -> None:
         text = self.status_line()
