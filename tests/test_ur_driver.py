@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from polling import wait_for
 from wocfd import geometry
 from wocfd.errors import (ConfigError, ConnectionLostError, DriverInitializationError,
                           DriverTimeoutError, RobotFaultError, UnreachableError)
@@ -270,8 +271,10 @@ def test_external_control_hands_over_and_back():
             target = moved(robot.flange_pose(), dz=-5.0)
             robot.move_linear(target)
             robot.close()
+            # the script's end reaches the status a tick later, later still on a loaded machine
+            wait_for(lambda: not emu.control.status()["script_running"], 3.0,
+                     "the control script ended")
             st = emu.control.status()
-            assert not st["script_running"]
             assert st["playing_program"] == "after External Control node"
             assert st["runtime_state"] == "PLAYING"
             assert st["received"]["script"] == 0       # nothing uploaded on the script port
