@@ -731,9 +731,7 @@ def _fit_one_leg(profiles, t, s, bend, vertex, direction, normal, follow, trunca
     contrast = light - dark
     if contrast < MIN_CONTRAST:
         raise _Rejected(f"leg {k}: edge contrast {contrast:.0f}")
-    first, last = profiles[:, :3].sum(axis=1), profiles[:, -3:].sum(axis=1)
-    offsets, slopes, valid = _crossings(profiles, t, _local_mid(first, last), first - last,
-                                        contrast)
+    offsets, slopes, valid = _crossings(profiles, t, _local_mid(profiles), contrast)
     if follow is not None:
         valid &= (np.abs(offsets)
                   <= follow.tolerance + 0.01 * np.maximum(s - follow.known, 0.0))
@@ -765,37 +763,32 @@ def _robust_parabola(a: np.ndarray, r: np.ndarray):
     """
     mid, scale = (a.max() + a.min()) / 2.0, max((a.max() - a.min()) / 2.0, 1.0)
     x = (a - mid) / scale                             # -1 .. 1, for a well-conditioned solve
-    x2 = x * x
-    # Each point's terms of the normal equations: one product with the mask per iteration
-    # gives them all (sums of 1, x .. x^4 and of r, x r, x^2 r over the points used).
-    terms = np.stack([np.ones_like(x), x, x2, x2 * x, x2 * x2, r, x * r, x2 * r])
+    basis = np.column_stack([np.ones_like(x), x, x * x])
     used = np.ones(len(a), bool)
     for _ in range(4):
-        if np.count_nonzero(used) < _MIN_STATIONS:
+        if used.sum() < _MIN_STATIONS:
             raise _Rejected("too few edge points on a curve")
-        s0, s1, s2, s3, s4, t0, t1, t2 = terms @ used.astype(float)
-        normal_matrix = np.array([[s0, s1, s2], [s1, s2, s3], [s2, s3, s4]])
-        coef = np.linalg.solve(normal_matrix, np.array([t0, t1, t2]))
-        residual = r - (coef[0] + coef[1] * x + coef[2] * x2)
-        distance = np.abs(residual)
+        b = basis[used]
+        normal_matrix = b.T @ b
+        coef = np.linalg.solve(normal_matrix, b.T @ r[used])
+        distance = np.abs(r - basis @ coef)
         spread = 1.4826 * _median(distance[used])
         new_used = distance <= max(3.5 * spread, 0.02)
         if (new_used == used).all():
             break
         used = new_used
-    residual = residual[used]
+    residual = (r - basis @ coef)[used]
     rms = math.sqrt(float(residual @ residual) / max(len(residual) - 3, 1))
     # The naive standard error is too small: neighbouring stations share pixels and the
     # leg's extent moves with the noise. Measured on rendered legs (blur 2, noise 5): the
     # curvature term scatters 2.4 times more than the naive error says.
-    inverse_22 = (s0 * s2 - s1 * s1) / float(np.linalg.det(normal_matrix))
-    k2_error = _CURVATURE_ERROR_INFLATION * rms * math.sqrt(inverse_22)
+    k2_error = (_CURVATURE_ERROR_INFLATION * rms
+                * math.sqrt(float(np.linalg.inv(normal_matrix)[2, 2])))
     if abs(coef[2]) < max(_MIN_SAGITTA_PX, 3.0 * k2_error):
-        s0, s1, s2, _, _, t0, t1, _ = terms @ used.astype(float)
-        line = np.linalg.solve(np.array([[s0, s1], [s1, s2]]), np.array([t0, t1]))
-        coef = np.append(line, 0.0)
-        distance = np.abs(r - (line[0] + line[1] * x))[used]
-        rms = math.sqrt(float(distance @ distance) / max(int(np.count_nonzero(used)) - 2, 1))
+        b = basis[used, :2]
+        coef = np.append(np.linalg.solve(b.T @ b, b.T @ r[used]), 0.0)
+        distance = np.abs(r - basis @ coef)
+        rms = math.sqrt(float(distance[used] @ distance[used]) / max(int(used.sum()) - 2, 1))
     k0, k1, k2 = (float(c) for c in coef)
     c2 = k2 / scale ** 2
     c1 = k1 / scale - 2.0 * k2 * mid / scale ** 2
@@ -819,25 +812,25 @@ def _end_of_run(ok: np.ndarray, misses: int = 3) -> int:
     return len(ok) if len(hits) == 0 else int(good[0] + hits[0])
 
 
-def _local_mid(first: np.ndarray, last: np.ndarray) -> np.ndarray:
-    """Per profile, the grey level halfway between its own light and dark ends (``first``,
-    ``last``: the sums of its first and last three samples), averaged over ``_MID_WINDOW``
-    neighbouring stations: under uneven light (a gradient, vignetting, a reflection next to
-    the leg) the edge is where the local levels cross, not a global one."""
-    ends = (first + last) / 6.0
+def _local_mid(profiles: np.ndarray) -> np.ndarray:
+    """Per profile, the grey level halfway between its own light and dark ends, averaged over
+    ``_MID_WINDOW`` neighbouring stations: under uneven light (a gradient, vignetting, a
+    reflection next to the leg) the edge is where the local levels cross, not a global one."""
+    ends = (profiles[:, :3].mean(axis=1) + profiles[:, -3:].mean(axis=1)) / 2.0
     n = min(_MID_WINDOW, len(ends))
     if n < 2:
         return ends.astype(np.float32)
-    padded = np.concatenate((np.repeat(ends[:1], n // 2), ends,
-                             np.repeat(ends[-1:], n - 1 - n // 2)))
-    return np.convolve(padded, np.full(n, 1.0 / n), mode="valid").astype(np.float32)
+    kernel = np.ones(n) / n
+    padded = np.concatenate((np.repeat(ends[:1], n // 2), ends,       # np.pad(mode="edge"),
+                             np.repeat(ends[-1:], n - 1 - n // 2)))   # without its overhead
+    return np.convolve(padded, kernel, mode="valid").astype(np.float32)
 
 
-def _crossings(profiles: np.ndarray, t: np.ndarray, mid: np.ndarray, ends: np.ndarray,
-               contrast: float):
-    """Per profile: offset of the downward crossing of its level ``mid`` nearest the
-    profile's centre (linear between samples), the slope there, and whether the profile is a
-    clean edge (``ends``: its first three samples' sum minus its last three's)."""
+def _crossings(profiles: np.ndarray, t: np.ndarray, mid, contrast: float):
+    """Per profile: offset of the downward crossing of ``mid`` (one level, or one per
+    profile) nearest the profile's centre (linear between samples), the slope there, and
+    whether the profile is a clean edge."""
+    mid = np.broadcast_to(np.asarray(mid, dtype=np.float32), (len(profiles),))
     above = profiles >= mid[:, None]
     down = above[:, :-1] & ~above[:, 1:]
     # Among several crossings (only possible inside the blurred step) take the central one.
@@ -848,6 +841,7 @@ def _crossings(profiles: np.ndarray, t: np.ndarray, mid: np.ndarray, ends: np.nd
     drop = p0 - p1
     with np.errstate(divide="ignore", invalid="ignore"):
         offsets = t[pick] + (p0 - mid) / drop * _STEP_PX
+    ends = profiles[:, :3].sum(axis=1) - profiles[:, -3:].sum(axis=1)
     valid = (down[rows, pick] & (ends > 1.8 * contrast) & (drop > 0)
              & (np.abs(offsets) < t[-1] - 1.0))
     return offsets, drop / _STEP_PX, valid
