@@ -11,6 +11,9 @@ real cell throws at the calibration that the clean benchmark does not.
   to 2 deg of tilt;
 - ``bump``: the camera mount bumped by 0.1 deg and 0.1 mm about and along a random axis between
   a full run and a run with its cached camera calibration (``Case.bumped`` is the second scene).
+
+``coverage_case(seed)`` is the distribution on which the 95 % bound is judged (issue 9, ``wocfd
+bench --coverage``): repeatability 0.005-0.3 mm, grey noise 1-12, the repeatability configured.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ CAPTURE_DEG = 15.0
 CAPTURE_TILT_DEG = 2.0
 BUMP_DEG = 0.1
 BUMP_MM = 0.1
+COVERAGE_REPEATABILITY_MM = (0.005, 0.3)
 
 
 @dataclass(frozen=True)
@@ -56,6 +60,22 @@ def adversarial_case(kind: str, seed: int) -> Case:
     base = random_scene(seed)
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), KINDS.index(kind), 0xAD5]))
     return globals()[f"_{kind}"](base, rng, seed)
+
+
+def coverage_case(seed: int) -> tuple[Scene, float]:
+    """Random scene ``seed`` with robot repeatability 0.005-0.3 mm (log-uniform; its rotation
+    scaled alike; at the start pose too, as a real robot) and grey noise 1-12, and that
+    repeatability (mm), which the run is told (the datasheet value,
+    ``calibration.robot_repeatability_mm``)."""
+    base = random_scene(seed)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xC0FE]))
+    rep = math.exp(rng.uniform(*np.log(COVERAGE_REPEATABILITY_MM)))
+    noise = rng.uniform(*GREY_NOISE)
+    robot = dataclasses.replace(base.robot, repeatability_mm=rep,
+                                repeatability_rad=base.robot.repeatability_rad * rep / 0.02,
+                                repeatability_at_start=True)
+    camera = dataclasses.replace(base.camera, grey_noise=noise)
+    return base.replace(robot=robot, camera=camera), rep
 
 
 def with_features(scene: Scene, extra: dict[str, np.ndarray]) -> Scene:

@@ -243,7 +243,8 @@ def realistic_scene(seed: int) -> Scene:
                                        angle_sigma_rad=deg(lv["angle_sigma_deg"])),
         settle_vibration=Vibration(amplitude_mm=u(lv["vibration_amplitude_mm"]),
                                    frequency_hz=u(lv["vibration_frequency_hz"]),
-                                   decay_s=u(lv["vibration_decay_s"])))
+                                   decay_s=u(lv["vibration_decay_s"])),
+        repeatability_at_start=True)
     work_object = dataclasses.replace(
         base.work_object,
         background=Background(texture="machined", contrast=u(lv["contrast"])),

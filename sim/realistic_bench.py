@@ -136,11 +136,16 @@ def _score(world, result) -> dict:
         if excess_points is not None or excess_grid is not None else math.inf
     s = result.stats
     pos = score["truth_error"]["position_mm"]
+    ctrl = controller_frame_error(world, result.base_T_wobj, cal.view1_base_R_flange)
+    bound_deg = math.degrees(result.uncertainty_rad)
     return {
         "outcome": "wrong" if worst > WRONG_MM else "calibrated",
         "position_mm": pos, "orientation_deg": score["truth_error"]["orientation_deg"],
-        "uncertainty_mm": result.uncertainty_mm,
+        "uncertainty_mm": result.uncertainty_mm, "uncertainty_deg": bound_deg,
         "within_bound": pos <= result.uncertainty_mm,
+        **ctrl,
+        "within_bound_controller": ctrl["controller_position_mm"] <= result.uncertainty_mm
+        and ctrl["controller_orientation_deg"] <= bound_deg,
         "tool_points_max_mm": c["points_max_mm"], "tool_points_true_max_mm": t["points_max_mm"],
         "tool_excess_mm": excess_points, "tool_grid_mean_mm": c["grid_mean_mm"],
         "tool_grid_true_mean_mm": t["grid_mean_mm"], "tool_grid_excess_mm": excess_grid,
@@ -148,6 +153,33 @@ def _score(world, result) -> dict:
         "compute_time_s": s.compute_time_s,
         "vision_ms_per_frame": 1e3 * s.vision_time_s / max(1, s.images),
     }
+
+
+def controller_frame(world, base_R_approach: np.ndarray) -> np.ndarray:
+    """The true frame as this controller sees it: fitted (as the calibration fits its points)
+    to the designated points in the controller's coordinates
+    (:meth:`SimWorld.controller_points`, view 1's orientation). Without a kinematic error it is
+    the hidden frame."""
+    from wocfd.calibration.steps import fit_work_object_frame
+
+    points = world.scene.work_object_spec().points
+    seen = world.controller_points(base_R_approach)
+    nominal = np.array([p.nominal_mm for p in points])
+    measured = np.array([seen[p.name] for p in points])
+    return fit_work_object_frame(nominal, measured, len(points) == 3)[0]
+
+
+def controller_frame_error(world, base_T_wobj: np.ndarray, base_R_approach: np.ndarray) -> dict:
+    """A calibrated frame against :func:`controller_frame` (what a tool commanded through this
+    controller needs), and how far that frame is from the hidden physical one (the arm's own
+    error at the part)."""
+    from wocfd import geometry
+
+    ctrl = controller_frame(world, base_R_approach)
+    pos, ang = geometry.frame_error(base_T_wobj, ctrl)
+    arm_pos, arm_ang = geometry.frame_error(ctrl, world.scene.work_object.base_T_wobj)
+    return {"controller_position_mm": pos, "controller_orientation_deg": math.degrees(ang),
+            "arm_frame_position_mm": arm_pos, "arm_frame_orientation_deg": math.degrees(arm_ang)}
 
 
 def _stats(values, fmt: str = "{:.4f}") -> str:
@@ -158,8 +190,14 @@ def _stats(values, fmt: str = "{:.4f}") -> str:
 
 
 ROWS = [
-    ("frame position error (mm)", "position_mm"),
-    ("frame orientation error (deg)", "orientation_deg"),
+    ("frame position error against the physical frame (mm)", "position_mm"),
+    ("frame orientation error against the physical frame (deg)", "orientation_deg"),
+    ("frame position error in the controller's coordinates (mm)", "controller_position_mm"),
+    ("frame orientation error in the controller's coordinates (deg)",
+     "controller_orientation_deg"),
+    ("... the controller's true frame against the physical one (mm)", "arm_frame_position_mm"),
+    ("stated 95 % bound, position (mm)", "uncertainty_mm"),
+    ("stated 95 % bound, orientation (deg)", "uncertainty_deg"),
     ("tool-point error at the designated points, max per run (mm)", "tool_points_max_mm"),
     ("... the same through the true frame (mm)", "tool_points_true_max_mm"),
     ("... calibrated minus true frame, worst point (mm)", "tool_excess_mm"),
@@ -194,9 +232,15 @@ def report(runs: list[dict]) -> str:
 
     lines.append(f"| tool-point error within {TOOL_TARGET_MM} mm of the true frame's at every "
                  "designated point | " + " | ".join(near(by[r]) for r in RUNS) + " |")
-    lines.append("| frame error within its stated 95 % bound | " + " | ".join(
-        f"{sum(1 for x in by[r] if x.get('within_bound'))}/"
-        f"{sum(1 for x in by[r] if 'within_bound' in x)}" for r in RUNS) + " |")
+    lines.append("| frame position error within its stated 95 % bound, physical frame | " +
+                 " | ".join(f"{sum(1 for x in by[r] if x.get('within_bound'))}/"
+                            f"{sum(1 for x in by[r] if 'within_bound' in x)}" for r in RUNS) +
+                 " |")
+    lines.append("| frame error within its stated 95 % bounds (position and orientation), "
+                 "controller's coordinates | " + " | ".join(
+                     f"{sum(1 for x in by[r] if x.get('within_bound_controller'))}/"
+                     f"{sum(1 for x in by[r] if 'within_bound_controller' in x)}"
+                     for r in RUNS) + " |")
     for label, key, *fmt in ROWS:
         cells = [_stats((x.get(key) for x in by[r] if x["outcome"] in ("calibrated", "wrong")),
                         *fmt) for r in RUNS]

@@ -34,7 +34,7 @@ SCENE_VERSION = 2
 #: keys that need ``wocfd_scene: 2`` (dotted, as in the file)
 VERSION_2_KEYS = ("camera.k2", "camera.p1", "camera.p2", "camera.focus_mm",
                   "camera.blur_per_mm_defocus", "camera.drift_per_run", "robot.kinematic_error",
-                  "robot.settle_vibration", "lighting", "work_object.background",
+                  "robot.settle_vibration", "robot.repeatability_at_start", "lighting", "work_object.background",
                   "work_object.clutter", "work_object.feature_style", "evaluation")
 BACKGROUNDS = ("none", "noise", "machined")
 ROBOT_MODELS = ("itri-7a6", "free")
@@ -154,6 +154,7 @@ class SceneRobot:
     settle_s: float = 0.2
     kinematic_error: KinematicError | None = None
     settle_vibration: Vibration | None = None
+    repeatability_at_start: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "start", _frozen_array(self.start, (4, 4)))
@@ -471,7 +472,8 @@ _ROBOT_NUMBERS = {  # file key -> (field, positive (else non-negative), degrees 
 
 def _robot(value: Any, f: str) -> SceneRobot:
     b = _block(value, f, "robot", required=("model", "start"),
-               optional=tuple(_ROBOT_NUMBERS) + ("kinematic_error", "settle_vibration"))
+               optional=tuple(_ROBOT_NUMBERS) + ("kinematic_error", "settle_vibration",
+                                                 "repeatability_at_start"))
     model = coerce(b["model"], Literal["itri-7a6", "free"], file=f, key="robot.model")
     out: dict[str, Any] = {"model": model, "start": _pose(b["start"], f, "robot.start")}
     for key, (name, positive, degrees) in _ROBOT_NUMBERS.items():
@@ -480,6 +482,9 @@ def _robot(value: Any, f: str) -> SceneRobot:
             out[name] = math.radians(v) if degrees else v
     if "kinematic_error" in b:
         out["kinematic_error"] = _kinematic_error(b["kinematic_error"], f)
+    if "repeatability_at_start" in b:
+        out["repeatability_at_start"] = coerce(b["repeatability_at_start"], bool, file=f,
+                                               key="robot.repeatability_at_start")
     if "settle_vibration" in b:
         key = "robot.settle_vibration"
         v = _block(b["settle_vibration"], f, key,
@@ -736,6 +741,8 @@ def version_2_mapping(scene: Scene) -> dict[str, dict[str, Any]]:
                 "angle_sigma_deg": math.degrees(ke.angle_sigma_rad)}
     if rob.settle_vibration is not None:
         out["robot"]["settle_vibration"] = dataclasses.asdict(rob.settle_vibration)
+    if rob.repeatability_at_start:
+        out["robot"]["repeatability_at_start"] = True
     if wo.background != Background():
         out["work_object"]["background"] = dataclasses.asdict(wo.background)
     if wo.clutter != Clutter():

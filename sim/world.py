@@ -15,8 +15,11 @@ follows the same normalised profile, and every stop adds ``settle_s``.
 
 Repeatability. After every stop the actual flange pose is the commanded one with a translation
 N(0, repeatability_mm^2) per base axis and a rotation N(0, repeatability_rad^2) per flange axis
-about the flange origin. Robot and image noise come from two child generators of one
-``SeedSequence(scene.seed)``, so the number of images taken never changes the robot's draws.
+about the flange origin; with ``robot.repeatability_at_start`` (version 2) the start pose too (a
+real robot standing at its start got there by some motion; its own child generator, drawn
+once; version 1's start is exact). Robot and image noise come from two child
+generators of one ``SeedSequence(scene.seed)``, so the number of images taken never changes the
+robot's draws.
 
 Version-2 effects (docs/scenes.md), each from its own child generator so that a version-1 scene
 draws exactly what it drew before:
@@ -52,7 +55,7 @@ from . import kinematics
 from .scene import Scene, SceneCamera, default_scene, load_scene, scene_file
 
 #: the child generators of SeedSequence(scene.seed), in this order (version 1 used the first two)
-_STREAMS = ("robot", "image", "kinematics", "vibration", "drift", "lighting")
+_STREAMS = ("robot", "image", "kinematics", "vibration", "drift", "lighting", "start")
 
 #: path samples of a planned move are at most this far apart (joint-limit and branch checks)
 PATH_STEP_MM = 5.0
@@ -226,6 +229,8 @@ class SimWorld:
         self._joints = None if self._arm is None else self._arm.inverse(start)
         self._start_joints = None if self._joints is None else self._joints.copy()
         self._actual = self._real_pose(start, self._joints)
+        if scene.robot.repeatability_at_start:
+            self._actual = self._with_stop_error(self._actual, rngs["start"])
         self._stopped_at = self.clock.now()
         self._shake: tuple[np.ndarray, float] | None = None
         self._moving = False
@@ -242,6 +247,17 @@ class SimWorld:
         """Where the flange really is (without repeatability or vibration) when the controller
         puts it at ``commanded`` (with ``joints``: its joint vector; itri-7a6)."""
         return self._real_pose(np.asarray(commanded, dtype=float), joints)
+
+    def _with_stop_error(self, pose: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """``pose`` moved by one draw of the robot's repeatability (translation, then rotation
+        about the flange origin)."""
+        rob = self.scene.robot
+        dt = rng.normal(0.0, rob.repeatability_mm, 3)
+        dr = rng.normal(0.0, rob.repeatability_rad, 3)
+        out = np.array(pose, dtype=float)
+        out[:3, :3] = out[:3, :3] @ geometry.rotvec_to_matrix(dr)
+        out[:3, 3] += dt
+        return out
 
     def _real_pose(self, commanded: np.ndarray, joints: np.ndarray | None) -> np.ndarray:
         if self._real_arm is not None and joints is not None:
@@ -358,14 +374,10 @@ class SimWorld:
         rob = self.scene.robot
         with self._lock:
             self._require_start(motion)
-            dt = self._robot_rng.normal(0.0, rob.repeatability_mm, 3)
-            dr = self._robot_rng.normal(0.0, rob.repeatability_rad, 3)
             self._commanded = np.array(commanded, dtype=float)
             self._joints = None if joints is None else np.array(joints, dtype=float)
-            actual = self._real_pose(self._commanded, self._joints)
-            actual[:3, :3] = actual[:3, :3] @ geometry.rotvec_to_matrix(dr)
-            actual[:3, 3] += dt
-            self._actual = actual
+            self._actual = self._with_stop_error(self._real_pose(self._commanded, self._joints),
+                                                 self._robot_rng)
             self._stopped_at = self.clock.now()
             if rob.settle_vibration is not None:
                 direction = self._vibration_rng.normal(size=3)
@@ -502,6 +514,34 @@ class SimWorld:
                 "grid_mean_mm": float(np.mean(at_grid)) if at_grid else None,
                 "grid_max_mm": float(np.max(at_grid)) if at_grid else None,
                 "unreachable": unreachable}
+
+    def controller_points(self, base_R_approach: np.ndarray, iterations: int = 8
+                          ) -> dict[str, np.ndarray]:
+        """The designated points in this controller's coordinates: where its nominal kinematics
+        says the tool tip (``evaluation.flange_T_tool``) is while the real arm holds the tip
+        physically on each point, the flange physically at ``base_R_approach`` (base, mm).
+        Without a kinematic error these are the points themselves; a frame fitted to them is
+        the best any frame can do for a tool commanded through this controller (at the points,
+        with that orientation). Points the arm cannot reach are left out."""
+        scene = self.scene
+        tool = np.asarray(scene.evaluation.flange_T_tool, dtype=float)
+        wobj_true = np.asarray(scene.work_object.base_T_wobj, dtype=float)
+        r_flange = np.asarray(base_R_approach, dtype=float)
+        out = {}
+        for point in scene.work_object_spec().points:
+            tip = geometry.transform_points(wobj_true, point.nominal_mm)
+            want = geometry.make_transform(r_flange, tip - r_flange @ tool[:3, 3])
+            command = want.copy()
+            try:
+                for _ in range(iterations):        # the arm's error is smooth: a fixed point
+                    joints = None if self._arm is None else \
+                        self._arm.inverse(command, self._start_joints)
+                    real = self._real_pose(command, joints)
+                    command = want @ geometry.invert(real) @ command
+            except kinematics.UnreachableError:
+                continue
+            out[point.name] = (command @ tool)[:3, 3]
+        return out
 
     # hidden truth
     @property

@@ -995,22 +995,12 @@ class ImprovedRun(RunBase):
         frame, residuals = steps.fit_work_object_frame(nominal, measured, three)
         res = np.linalg.norm(residuals, axis=1)
         noise = self._pixel_noise(points)
-        infos = [steps.point_information(list(t.observations), m.camera,
-                                         unit_weights(t.observations)) for t in points]
-        covs = [noise["sigma_px"] ** 2 * cov for cov, _ in infos]
-        consistency = identity.check_consistency(names, nominal, measured, covs,
-                                                 p.consistency_significance,
-                                                 p.consistency_floor_mm)
+        bound = frame_bound(names, nominal, measured, [list(t.observations) for t in points],
+                            m.camera, noise, self._vtcp_covariance, p)
+        consistency, vtcp_cov, sigma = bound.consistency, bound.vtcp_covariance, bound.sigma_px
         if not consistency.ok:
             raise self.fail(self._inconsistency_message(consistency))
-        inflation = max(1.0, consistency.raw_statistic / max(1, consistency.pairs))
-        if not three:
-            chi2 = sum(float(r @ np.linalg.solve(c, r)) for r, c in zip(residuals, covs))
-            inflation = max(inflation, chi2 / (3 * len(points) - 6))
-        vtcp_cov = self._vtcp_covariance(noise["sigma_px"])
-        unc_mm, unc_rad = steps.frame_uncertainty(
-            nominal, measured, [inflation * c for c in covs], three, samples=UNCERTAINTY_SAMPLES,
-            shared=[g for _, g in infos], shared_covariance=vtcp_cov)
+        unc_mm, unc_rad, inflation = bound.uncertainty_mm, bound.uncertainty_rad, bound.inflation
         residual_mm = float(np.sqrt(np.mean(res ** 2))) if not three else 0.0
         cal = CameraCalibration(
             flange_R_camera=m.flange_R_camera, scale_px_per_mm=m.scale_px_per_mm,
@@ -1021,6 +1011,7 @@ class ImprovedRun(RunBase):
             quality={"depth_mm": float(m.depth_mm or 0.0), **_vtcp_cov_keys(vtcp_cov)})
         evidence = {"pixel_sigma_px": noise["sigma_px"], "pixel_sigma_seen_px": noise["seen_px"],
                    "pixel_sigma_prior_px": noise["prior_px"], "residual_dof": noise["dof"],
+                   "pixel_sigma_frame_px": sigma,
                    "vtcp_sigma_mm": float(math.sqrt(max(0.0, np.trace(vtcp_cov)))),
                    "consistency_statistic": consistency.statistic,
                    "consistency_threshold": consistency.threshold,
@@ -1041,29 +1032,13 @@ class ImprovedRun(RunBase):
         return self._pixel_noise(measured)["sigma_px"]
 
     def _pixel_noise(self, points) -> dict[str, float]:
-        """The per-image noise (px at unit weight) this run's images show: the pooled
-        least-squares residuals of every point and of the anchor, or the configured robot
-        repeatability plus the detector's floor, whichever is larger."""
+        """:func:`pixel_noise` of this run's points and (after the camera steps) its anchor."""
         m = self.model
-        chi2, dof = 0.0, 0
-        for t in points:
-            obs = list(t.observations)
-            r = steps.observation_residuals(obs, m.flange_p_vtcp, m.camera, t.estimate)
-            # weighted: far from the target pixel a residual is mostly the affine model's error
-            chi2 += float(np.sum((unit_weights(obs)[:, None] * r) ** 2))
-            dof += 2 * len(obs) - 3
-        if self.second is not None:
-            obs = [o for o, _ in self.anchor_obs]
-            r = steps.observation_residuals(obs, m.flange_p_vtcp, m.camera,
-                                            self.second.base_p_anchor)
-            chi2 += float(np.sum((unit_weights(obs)[:, None] * r) ** 2))
-            dof += 2 * len(obs) - 5           # X and I, less the exact depth-match row
-        # chi2 / the median of chi-square(dof): the run's few residuals give the noise
-        seen = math.sqrt(chi2 / identity.chi2_quantile(dof, NOISE_CONFIDENCE)) if dof > 0 else 0.0
-        prior = math.hypot(DETECTION_FLOOR_PX, self.params.robot_repeatability_mm *
-                           m.scale_px_per_mm)
-        return {"sigma_px": max(seen, prior), "seen_px": seen, "prior_px": prior,
-                "dof": float(dof)}
+        anchor = None if self.second is None else \
+            ([o for o, _ in self.anchor_obs], self.second.base_p_anchor)
+        return pixel_noise([(list(t.observations), t.estimate) for t in points], anchor,
+                           m.camera, m.flange_p_vtcp,
+                           self.params.robot_repeatability_mm * m.scale_px_per_mm)
 
     def _vtcp_covariance(self, sigma_px: float) -> np.ndarray:
         """The virtual TCP's covariance (flange, mm^2): from this run's anchor images, or the
@@ -1111,6 +1086,79 @@ class ImprovedRun(RunBase):
             raise GateRefusal(self.machine.state.value,
                               "the result misses the acceptance gates: " + "; ".join(missed) +
                               "; the stored result is kept", result)
+
+
+def pixel_noise(points, anchor, camera: steps.LocalCamera, flange_p_vtcp: np.ndarray,
+                robot_px: float) -> dict[str, float]:
+    """The per-image noise (px at unit weight) a run's images show: the pooled least-squares
+    residuals of every point (``points``: (observations, estimate) each) and of the anchor
+    (``anchor``: (observations, estimate) or None), or the configured robot repeatability seen
+    in the image (``robot_px``) plus the detector's floor, whichever is larger. ``chi2`` and
+    ``dof`` are the pooled sum and its degrees of freedom."""
+    chi2, dof = 0.0, 0
+    for obs, estimate in points:
+        r = steps.observation_residuals(obs, flange_p_vtcp, camera, estimate)
+        # weighted: far from the target pixel a residual is mostly the affine model's error
+        chi2 += float(np.sum((unit_weights(obs)[:, None] * r) ** 2))
+        dof += 2 * len(obs) - 3
+    if anchor is not None:
+        obs, estimate = anchor
+        r = steps.observation_residuals(obs, flange_p_vtcp, camera, estimate)
+        chi2 += float(np.sum((unit_weights(obs)[:, None] * r) ** 2))
+        dof += 2 * len(obs) - 5           # X and I, less the exact depth-match row
+    seen = steps.pooled_noise(chi2, dof, 0.0, NOISE_CONFIDENCE)
+    prior = math.hypot(DETECTION_FLOOR_PX, robot_px)
+    return {"sigma_px": max(seen, prior), "seen_px": seen, "prior_px": prior,
+            "dof": float(dof), "chi2": chi2}
+
+
+@dataclass(frozen=True, eq=False)
+class FrameBound:
+    """:func:`frame_bound`'s outcome: the 95 % bound, the consistency test, the per-image
+    noise the bound used (px) and its ratio squared to the images' own estimate
+    (``inflation``), and the virtual TCP's covariance at that noise."""
+
+    uncertainty_mm: float
+    uncertainty_rad: float
+    consistency: identity.Consistency
+    sigma_px: float
+    inflation: float
+    vtcp_covariance: np.ndarray
+
+
+def frame_bound(names, nominal: np.ndarray, measured: np.ndarray, observations,
+                camera: steps.LocalCamera, noise: dict[str, float], vtcp_covariance,
+                params: CalibrationParams, samples: int = UNCERTAINTY_SAMPLES,
+                seed: int = 0) -> FrameBound:
+    """The geometric consistency test and the frame's 95 % bound from a run's evidence:
+    ``observations`` (each point's images), ``noise`` (:func:`pixel_noise`) and
+    ``vtcp_covariance(sigma_px)`` (the virtual TCP's covariance at a per-image noise). The bound
+    is computed even when the test fails (the caller refuses)."""
+    three = len(measured) == 3
+    _, residuals = steps.fit_work_object_frame(nominal, measured, three)
+    infos = [steps.point_information(obs, camera, unit_weights(obs)) for obs in observations]
+    covs = [noise["sigma_px"] ** 2 * cov for cov, _ in infos]
+    consistency = identity.check_consistency(names, nominal, measured, covs,
+                                             params.consistency_significance,
+                                             params.consistency_floor_mm)
+    # The frame's residuals (the distances' misfits; with four points or more the Kabsch
+    # residuals, which contain them) are more samples of the same per-image noise: pooled with
+    # the images' residuals, not a factor max(1, chi2 / dof) on top (from 3 degrees of freedom
+    # that factor is above 1 in half the runs by chance alone: it widened the bounds it touched)
+    if three:
+        misfit, misfit_dof = consistency.raw_statistic, consistency.pairs
+    else:
+        misfit = sum(float(r @ np.linalg.solve(c, r)) for r, c in zip(residuals, covs))
+        misfit_dof = 3 * len(measured) - 6
+    sigma = steps.pooled_noise(noise["chi2"] + misfit * noise["sigma_px"] ** 2,
+                               int(noise["dof"]) + misfit_dof, noise["prior_px"],
+                               NOISE_CONFIDENCE)
+    inflation = (sigma / noise["sigma_px"]) ** 2
+    vtcp_cov = vtcp_covariance(sigma)
+    unc_mm, unc_rad = steps.frame_uncertainty(
+        nominal, measured, [inflation * c for c in covs], three, samples=samples, seed=seed,
+        shared=[g for _, g in infos], shared_covariance=vtcp_cov)
+    return FrameBound(unc_mm, unc_rad, consistency, sigma, inflation, vtcp_cov)
 
 
 def unit_weights(observations) -> np.ndarray:

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import geometry
+from .identity import chi2_quantile
 
 _S = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
@@ -408,6 +409,14 @@ def vtcp_covariance(observations: list[Observation], camera: LocalCamera,
 
 # --- step E: the frame -----------------------------------------------------------------------
 
+def pooled_noise(chi2: float, dof: int, prior_px: float, confidence: float) -> float:
+    """The per-image noise (px) that residuals summing to ``chi2`` (px^2, at unit weight) over
+    ``dof`` degrees of freedom show, at ``confidence`` (``chi2`` over the chi-square quantile
+    1 - confidence; 0.5: the median), or ``prior_px`` when that is larger."""
+    seen = math.sqrt(chi2 / chi2_quantile(dof, confidence)) if dof > 0 else 0.0
+    return max(seen, prior_px)
+
+
 def frame_uncertainty(nominal_points: np.ndarray, measured_points: np.ndarray,
                       covariances: list[np.ndarray], use_three_points: bool,
                       samples: int = 200, seed: int = 0,
@@ -415,20 +424,21 @@ def frame_uncertainty(nominal_points: np.ndarray, measured_points: np.ndarray,
                       shared_covariance: np.ndarray | None = None) -> tuple[float, float]:
     """95th percentile of the frame's position (mm) and orientation (rad) error when the
     points scatter with their covariances (Monte Carlo through the same frame fit). With
-    ``shared`` (one 3x3 gain per point) and ``shared_covariance``, one common error d ~
+    ``shared`` (one 3xm gain per point) and ``shared_covariance`` (m x m), one common error d ~
     N(0, shared_covariance) per sample also moves point k by ``shared[k] @ d`` (the virtual
-    TCP's error, which every point carries)."""
+    TCP's error, which every point carries; a view's common error)."""
     rng = np.random.default_rng(seed)
     p = np.asarray(measured_points, dtype=float)
     base = fit_work_object_frame(nominal_points, p, use_three_points)[0]
     chol = [np.linalg.cholesky(c + 1e-12 * np.eye(3)) for c in covariances]
     common = None if shared_covariance is None else \
-        np.linalg.cholesky(np.asarray(shared_covariance) + 1e-12 * np.eye(3))
+        np.linalg.cholesky(np.asarray(shared_covariance) +
+                           1e-12 * np.eye(len(shared_covariance)))
     pos, ang = [], []
     for _ in range(samples):
         noisy = np.array([pi + li @ rng.standard_normal(3) for pi, li in zip(p, chol)])
         if common is not None:
-            d = common @ rng.standard_normal(3)
+            d = common @ rng.standard_normal(len(common))
             noisy = noisy + np.array([g @ d for g in shared])
         frame = fit_work_object_frame(nominal_points, noisy, use_three_points)[0]
         d_pos, d_ang = geometry.pose_distance(frame, base)

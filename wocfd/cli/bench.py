@@ -34,6 +34,11 @@ def register(subparsers) -> None:
                         "distractor, noisy, capture, bump, or 'all'); reports calibrated, "
                         "refusals by reason, silent wrong answers, coverage and tightness of "
                         "the bound, capture-range successes and robot time")
+    p.add_argument("--coverage", action="store_true",
+                   help="measure the 95 %% bound instead: --scenes random scenes with robot "
+                        "repeatability 0.005-0.3 mm and grey noise 1-12 (the repeatability "
+                        "configured, gates off); reports how often the true error is inside "
+                        "the bound and the p95 of error / bound, for position and orientation")
     p.add_argument("--world", choices=("clean", "realistic"), default="clean",
                    help="clean: the random scenes as they are (default); realistic: the same "
                         "cells with a real cell's imperfections (docs/benchmarks.md), two runs "
@@ -277,7 +282,100 @@ def run_adversarial(args: argparse.Namespace) -> int:
     return 1 if any(r["outcome"] == "silent wrong" for r in runs) else 0
 
 
+def run_coverage_case(seed: int) -> dict:
+    """One run of ``coverage_case(seed)`` with the gates off: true errors and the 95 % bound."""
+    from .. import geometry
+    from ..calibration.engine import calibrate
+    from ..calibration.model import AcceptanceGates, CalibrationParams
+    from ..errors import CalibrationError
+    from ..sim.adversarial import coverage_case
+    from ..sim.plugins import SimCamera, SimRobot
+    from ..sim.world import create_world, drop_world
+
+    scene, rep = coverage_case(seed)
+    out = {"seed": seed, "repeatability_mm": rep, "grey_noise": scene.camera.grey_noise}
+    name = f"coverage-{seed}"
+    drop_world(name)
+    create_world(name, scene)
+    robot, camera = SimRobot(world=name), SimCamera(world=name)
+    robot.connect()
+    camera.open()
+    off = AcceptanceGates(max_uncertainty_mm=math.inf, max_uncertainty_rad=math.inf,
+                          max_residual_mm=math.inf)
+    try:
+        result = calibrate(robot, camera, scene.work_object_spec(),
+                           CalibrationParams(robot_repeatability_mm=rep, accept=off))
+    except CalibrationError as err:
+        out.update(ok=False, reason=str(err))
+        return out
+    finally:
+        drop_world(name)
+    pos, ang = geometry.frame_error(result.base_T_wobj, scene.work_object.base_T_wobj)
+    out.update(ok=True, position_mm=pos, orientation_deg=math.degrees(ang),
+               bound_mm=result.uncertainty_mm, bound_deg=math.degrees(result.uncertainty_rad))
+    return out
+
+
+#: repeatability bands of the coverage report (mm)
+COVERAGE_BANDS = ((0.0, 0.02), (0.02, 0.05), (0.05, math.inf))
+
+
+def coverage_report(runs: list[dict]) -> str:
+    """Coverage (share of runs whose true error is inside the 95 % bound) and tightness (p95 of
+    error / bound), for position and orientation, overall and by repeatability band."""
+    lines = ["| repeatability (mm) | runs | position: inside / p95 of error/bound | "
+             "orientation: inside / p95 of error/bound | bound mean mm / deg |",
+             "|---|---|---|---|---|"]
+    ok = [r for r in runs if r["ok"]]
+    bands = [("all", 0.0, math.inf)] + [(f"{lo:g}-{hi:g}" if hi < math.inf else f">= {lo:g}",
+                                          lo, hi) for lo, hi in COVERAGE_BANDS]
+    for label, lo, hi in bands:
+        rs = [r for r in ok if lo <= r["repeatability_mm"] < hi]
+        if not rs:
+            continue
+        pos = np.array([r["position_mm"] / r["bound_mm"] for r in rs])
+        ang = np.array([r["orientation_deg"] / r["bound_deg"] for r in rs])
+        lines.append(f"| {label} | {len(rs)} | {100 * np.mean(pos <= 1):.0f} % / "
+                     f"{np.percentile(pos, 95):.2f} | {100 * np.mean(ang <= 1):.0f} % / "
+                     f"{np.percentile(ang, 95):.2f} | "
+                     f"{np.mean([r['bound_mm'] for r in rs]):.3f} / "
+                     f"{np.mean([r['bound_deg'] for r in rs]):.3f} |")
+    failed = [r for r in runs if not r["ok"]]
+    if failed:
+        lines += ["", "No frame (refused before the frame), by reason (seeds):"]
+        groups: dict[str, list[int]] = {}
+        for r in failed:
+            groups.setdefault(_reason_kind(r["reason"]), []).append(r["seed"])
+        for reason, seeds in sorted(groups.items(), key=lambda kv: -len(kv[1])):
+            lines.append(f"- {len(seeds)} x {reason} ({', '.join(map(str, seeds))})")
+    return "\n".join(lines)
+
+
+def run_coverage(args: argparse.Namespace) -> int:
+    seeds = [args.seed + i for i in range(args.scenes)]
+    t0 = time.perf_counter()
+    if args.jobs > 1:
+        with ProcessPoolExecutor(args.jobs) as pool:
+            runs = list(pool.map(run_coverage_case, seeds))
+    else:
+        runs = []
+        for k, seed in enumerate(seeds, 1):
+            runs.append(run_coverage_case(seed))
+            print(f"wocfd bench: {k}/{len(seeds)} coverage scene {seed}: "
+                  f"{'ok' if runs[-1]['ok'] else 'no frame'}", file=sys.stderr, flush=True)
+    wall = time.perf_counter() - t0
+    print(f"wocfd bench --coverage --scenes {args.scenes} --seed {args.seed} ({wall:.0f} s "
+          "wall)\n")
+    print(coverage_report(runs))
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as f:
+            json.dump(runs, f, indent=1)
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
+    if getattr(args, "coverage", False):
+        return run_coverage(args)
     if args.adversarial:
         return run_adversarial(args)
     if getattr(args, "world", "clean") == "realistic":
