@@ -1052,8 +1052,11 @@ class ImprovedRun(RunBase):
         if cached is None:
             cached = (CACHED_VTCP_SIGMA_MM ** 2) * np.eye(3)
         if self.camera_check is not None:       # what the check saw the line move, sideways
+            # the shift measured is a length in the plane across the line of sight: half its
+            # square per lateral axis (the whole square on each doubled it, and a check whose
+            # two images happened to disagree by chance refused a good run at 0.31 mm)
             sight = m.camera.sight
-            cached = cached + self.camera_check.line_shift_mm ** 2 * (
+            cached = cached + 0.5 * self.camera_check.line_shift_mm ** 2 * (
                 np.eye(3) - np.outer(sight, sight))
         return cached
 
