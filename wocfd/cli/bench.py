@@ -312,7 +312,8 @@ def run_coverage_case(seed: int) -> dict:
         drop_world(name)
     pos, ang = geometry.frame_error(result.base_T_wobj, scene.work_object.base_T_wobj)
     out.update(ok=True, position_mm=pos, orientation_deg=math.degrees(ang),
-               bound_mm=result.uncertainty_mm, bound_deg=math.degrees(result.uncertainty_rad))
+               bound_mm=result.uncertainty_mm, bound_deg=math.degrees(result.uncertainty_rad),
+               evidence=dict(result.evidence))
     return out
 
 
