@@ -33,10 +33,12 @@ TOOL_TARGET_MM = 0.05
 
 
 def run_scene(seed: int, method: str = "improved",
-              accept: tuple[float, float] | None = None) -> list[dict]:
+              accept: tuple[float, float] | None = None,
+              arm_accuracy_mm: float = 0.0) -> list[dict]:
     """Both runs of realistic scene ``seed``: one dict of numbers per run.
 
     :param accept: acceptance gates (max_uncertainty_mm, max_uncertainty_deg); None = defaults
+    :param arm_accuracy_mm: ``calibration.arm_accuracy_mm`` (the arm's pose-dependent error)
     """
     import dataclasses
 
@@ -51,7 +53,7 @@ def run_scene(seed: int, method: str = "improved",
     from wocfd.calibration import run as seams
 
     scene = realistic_scene(seed)
-    params = CalibrationParams(method=method)
+    params = CalibrationParams(method=method, arm_accuracy_mm=arm_accuracy_mm)
     if accept is not None:
         params = dataclasses.replace(params, accept=dataclasses.replace(
             params.accept, max_uncertainty_mm=accept[0],

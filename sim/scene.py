@@ -34,8 +34,9 @@ SCENE_VERSION = 2
 #: keys that need ``wocfd_scene: 2`` (dotted, as in the file)
 VERSION_2_KEYS = ("camera.k2", "camera.p1", "camera.p2", "camera.focus_mm",
                   "camera.blur_per_mm_defocus", "camera.drift_per_run", "robot.kinematic_error",
-                  "robot.settle_vibration", "robot.repeatability_at_start", "lighting", "work_object.background",
-                  "work_object.clutter", "work_object.feature_style", "evaluation")
+                  "robot.settle_vibration", "robot.repeatability_at_start", "lighting",
+                  "work_object.background", "work_object.clutter", "work_object.feature_style",
+                  "evaluation")
 BACKGROUNDS = ("none", "noise", "machined")
 ROBOT_MODELS = ("itri-7a6", "free")
 

@@ -3,12 +3,13 @@ inside the bound the engine's own code states (``engine.pixel_noise``, ``engine.
 in 90-98 % of runs, and the bound is not just big (p95 of error / bound at least 0.5), for
 position and for orientation.
 
-Math level, so that 300 runs cost about a second each hundred: an exact affine camera on the
+Math level, so that 300 runs cost a few seconds: an exact affine camera on the
 flange, the step-B/C poses of the virtual TCP (the anchor's first image, the 5 deg probe about
 the flange origin, the 60 deg turn about the line of sight, the 40 deg tilt), two images per view
 of each designated point, each image taken after a stop with the robot's repeatability (a base
-translation) and the detector's noise. Whole image calibrations on the same distribution are
-``wocfd bench --coverage`` (docs/benchmarks.md).
+translation) and the detector's noise; optionally an arm whose error differs at each flange
+orientation, with ``arm_accuracy_mm`` configured. Whole image calibrations on the same
+distribution are ``wocfd bench --coverage`` (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -40,10 +41,11 @@ def _camera(rng):
     return steps.LocalCamera.from_rotation(flange_R_camera, SCALE_PX_PER_MM), vtcp
 
 
-def _look(cam, vtcp, pose, point, rep_mm, detector_px, rng):
-    """One image after a stop at ``pose``: the flange really is rep_mm off (base translation)."""
+def _look(cam, vtcp, pose, point, rep_mm, detector_px, rng, arm_mm=(0.0, 0.0, 0.0)):
+    """One image after a stop at ``pose``: the flange really is rep_mm off (base translation),
+    and ``arm_mm`` off (the arm's error at this orientation)."""
     actual = pose.copy()
-    actual[:3, 3] += rng.normal(0.0, rep_mm, 3)
+    actual[:3, 3] += rng.normal(0.0, rep_mm, 3) + np.asarray(arm_mm)
     q = geometry.transform_points(geometry.invert(actual), point)
     offset = cam.jacobian @ (q - vtcp) + rng.normal(0.0, detector_px, 2)
     return steps.Observation(pose, offset)
@@ -53,7 +55,10 @@ def _pose_putting(vtcp, base_R_flange, point):
     return geometry.make_transform(base_R_flange, point - base_R_flange @ vtcp)
 
 
-def _synthetic_run(seed: int):
+def _synthetic_run(seed: int, arm_mm: float = 0.0, configure: bool = True):
+    """(position error / bound, orientation error / bound) of one synthetic run; ``arm_mm``: an
+    arm whose error differs by that much (1 sigma per axis) at each flange orientation other
+    than view 1's, configured as ``arm_accuracy_mm`` (unless not ``configure``)."""
     rng = np.random.default_rng(seed)
     cam, vtcp = _camera(rng)
     rep = math.exp(rng.uniform(math.log(0.005), math.log(0.3)))
@@ -73,9 +78,12 @@ def _synthetic_run(seed: int):
     view2 = geometry.rotation_about_point(vtcp, tilt_axis / np.linalg.norm(tilt_axis),
                                           math.radians(40.0))
     r2 = r1 @ view2[:3, :3]
-    anchor_obs = [_look(cam, vtcp, pose, anchor, rep, detector, rng)
-                  for pose in (start, probe, turn,
-                               _pose_putting(vtcp, r2, anchor + rng.normal(0, 0.2, 3)))]
+    arm = {"probe": rng.normal(0.0, arm_mm, 3), "turn": rng.normal(0.0, arm_mm, 3),
+           "view2": rng.normal(0.0, arm_mm, 3), "view1": np.zeros(3)}
+    anchor_obs = [_look(cam, vtcp, pose, anchor, rep, detector, rng, arm[name])
+                  for pose, name in ((start, "view1"), (probe, "probe"), (turn, "turn"),
+                                     (_pose_putting(vtcp, r2, anchor + rng.normal(0, 0.2, 3)),
+                                      "view2"))]
     weights = engine.offset_weights([o.offset_px for o in anchor_obs])
     anchor_est, vtcp_est, _ = steps.solve_feature_and_vtcp(anchor_obs, cam, (250.0, 1000.0),
                                                            weights)
@@ -83,10 +91,10 @@ def _synthetic_run(seed: int):
     observations, measured = [], []
     for point in truth:
         obs = []
-        for r in (r1, r2):
+        for r, name in ((r1, "view1"), (r2, "view2")):
             for miss in (1.0, 0.05):
                 pose = _pose_putting(vtcp_est, r, point + rng.normal(0.0, miss, 3))
-                obs.append(_look(cam, vtcp, pose, point, rep, detector, rng))
+                obs.append(_look(cam, vtcp, pose, point, rep, detector, rng, arm[name]))
         x, _ = steps.triangulate(obs, vtcp_est, cam,
                                  engine.offset_weights([o.offset_px for o in obs]))
         observations.append(obs)
@@ -99,25 +107,35 @@ def _synthetic_run(seed: int):
         return steps.vtcp_covariance(anchor_obs, cam, 1000.0, engine.unit_weights(anchor_obs),
                                      sigma_px)
 
+    params = CalibrationParams(robot_repeatability_mm=rep,
+                               arm_accuracy_mm=arm_mm if configure else 0.0)
     bound = engine.frame_bound(NAMES, CAD, measured, observations, cam, noise, vtcp_covariance,
-                               CalibrationParams(robot_repeatability_mm=rep), samples=200)
+                               params, samples=200, anchor_observations=anchor_obs,
+                               reference_R=r1)
     frame, _ = steps.fit_work_object_frame(CAD, measured, True)
     pos, ang = geometry.frame_error(frame, base_T_wobj)
     return pos / bound.uncertainty_mm, ang / bound.uncertainty_rad
 
 
-@pytest.fixture(scope="module")
-def ratios():
-    return np.array([_synthetic_run(seed) for seed in range(300)])
+@pytest.fixture(scope="module", params=[0.0, 0.1], ids=["repeatable arm", "arm error 0.1 mm"])
+def ratios(request):
+    return np.array([_synthetic_run(seed, request.param) for seed in range(300)])
 
 
 @pytest.mark.parametrize("column, what", [(0, "position"), (1, "orientation")])
 def test_the_95_percent_bound_covers_90_to_98_percent_of_runs(ratios, column, what):
     inside = float(np.mean(ratios[:, column] <= 1.0))
-    assert 0.90 <= inside <= 0.98, f"{what}: the true error is inside the bound in {inside:.0%}"
+    assert 0.90 <= inside <= 0.98, f"{what}: the true error is inside the bound in {inside:.1%}"
 
 
 @pytest.mark.parametrize("column, what", [(0, "position"), (1, "orientation")])
 def test_the_bound_is_not_just_big(ratios, column, what):
     p95 = float(np.percentile(ratios[:, column], 95))
     assert p95 >= 0.5, f"{what}: p95 of error / bound is {p95:.2f}"
+
+
+def test_without_the_arm_prior_an_arm_error_is_not_covered():
+    """The residuals cannot show an arm's pose-dependent error: unconfigured, it is missed."""
+    ratios = np.array([_synthetic_run(seed, 0.1, configure=False) for seed in range(60)])
+    inside = float(np.mean(ratios[:, 0] <= 1.0))
+    assert inside < 0.85, f"an unconfigured 0.1 mm arm error is inside the bound in {inside:.0%}"

@@ -996,7 +996,10 @@ class ImprovedRun(RunBase):
         res = np.linalg.norm(residuals, axis=1)
         noise = self._pixel_noise(points)
         bound = frame_bound(names, nominal, measured, [list(t.observations) for t in points],
-                            m.camera, noise, self._vtcp_covariance, p)
+                            m.camera, noise, self._vtcp_covariance, p,
+                            anchor_observations=[o for o, _ in self.anchor_obs]
+                            if self.second is not None else (),
+                            reference_R=m.view1_base_R_flange)
         consistency, vtcp_cov, sigma = bound.consistency, bound.vtcp_covariance, bound.sigma_px
         if not consistency.ok:
             raise self.fail(self._inconsistency_message(consistency))
@@ -1132,11 +1135,15 @@ class FrameBound:
 def frame_bound(names, nominal: np.ndarray, measured: np.ndarray, observations,
                 camera: steps.LocalCamera, noise: dict[str, float], vtcp_covariance,
                 params: CalibrationParams, samples: int = UNCERTAINTY_SAMPLES,
-                seed: int = 0) -> FrameBound:
+                seed: int = 0, anchor_observations=(),
+                reference_R: np.ndarray | None = None) -> FrameBound:
     """The geometric consistency test and the frame's 95 % bound from a run's evidence:
     ``observations`` (each point's images), ``noise`` (:func:`pixel_noise`) and
     ``vtcp_covariance(sigma_px)`` (the virtual TCP's covariance at a per-image noise). The bound
-    is computed even when the test fails (the caller refuses)."""
+    is computed even when the test fails (the caller refuses). With ``arm_accuracy_mm`` and
+    ``reference_R`` (view 1's orientation), an arm error per flange orientation
+    (:func:`steps.arm_error_gains`, through ``anchor_observations`` too) joins the common
+    errors; the returned virtual-TCP covariance includes its part (a cached run inherits it)."""
     three = len(measured) == 3
     _, residuals = steps.fit_work_object_frame(nominal, measured, three)
     infos = [steps.point_information(obs, camera, unit_weights(obs)) for obs in observations]
@@ -1153,14 +1160,31 @@ def frame_bound(names, nominal: np.ndarray, measured: np.ndarray, observations,
     else:
         misfit = sum(float(r @ np.linalg.solve(c, r)) for r, c in zip(residuals, covs))
         misfit_dof = 3 * len(measured) - 6
-    sigma = steps.pooled_noise(noise["chi2"] + misfit * noise["sigma_px"] ** 2,
+    shared = [g for _, g in infos]
+    arm, arm_chi2 = params.arm_accuracy_mm, 0.0
+    if arm > 0.0 and reference_R is not None:
+        anchor = list(anchor_observations)
+        arm_gains, vtcp_gain, response = steps.arm_error_gains(
+            anchor, unit_weights(anchor) if anchor else np.zeros(0), list(observations),
+            [unit_weights(obs) for obs in observations], camera, reference_R,
+            DEPTH_PRIOR_LOOSE_MM)
+        arm_chi2 = arm ** 2 * response      # what the arm's error adds to the residuals
+    sigma = steps.pooled_noise(max(0.0, noise["chi2"] - arm_chi2) +
+                               misfit * noise["sigma_px"] ** 2,
                                int(noise["dof"]) + misfit_dof, noise["prior_px"],
                                NOISE_CONFIDENCE)
     inflation = (sigma / noise["sigma_px"]) ** 2
-    vtcp_cov = vtcp_covariance(sigma)
+    vtcp_cov = shared_cov = vtcp_covariance(sigma)
+    if arm > 0.0 and reference_R is not None:
+        m = vtcp_gain.shape[1]
+        shared = [np.hstack([g, a]) for g, a in zip(shared, arm_gains)]
+        shared_cov = np.zeros((3 + m, 3 + m))
+        shared_cov[:3, :3] = vtcp_cov
+        shared_cov[3:, 3:] = arm ** 2 * np.eye(m)
+        vtcp_cov = vtcp_cov + arm ** 2 * vtcp_gain @ vtcp_gain.T
     unc_mm, unc_rad = steps.frame_uncertainty(
         nominal, measured, [inflation * c for c in covs], three, samples=samples, seed=seed,
-        shared=[g for _, g in infos], shared_covariance=vtcp_cov)
+        shared=shared, shared_covariance=shared_cov)
     return FrameBound(unc_mm, unc_rad, consistency, sigma, inflation, vtcp_cov)
 
 

@@ -126,6 +126,11 @@ class CalibrationParams:
     #: the robot's repeatability (mm, 1 sigma per axis): the uncertainty uses this or what the
     #: run's own images show, whichever is larger
     robot_repeatability_mm: float = 0.02
+    #: how far (mm, 1 sigma per axis) the arm's own error differs between two flange
+    #: orientations of one run (view 1, view 2, the virtual-TCP turn): what its absolute
+    #: accuracy varies by over 40-60 deg of reorientation. The run's residuals cannot show it
+    #: (it moves every point of a view alike); 0 = an arm without it
+    arm_accuracy_mm: float = 0.0
     #: a result is accepted only within these (``accept:`` in the config)
     accept: AcceptanceGates = field(default_factory=lambda: AcceptanceGates())
 
@@ -133,7 +138,8 @@ class CalibrationParams:
         if not 0.0 < self.consistency_significance < 0.5:
             raise ValueError("consistency_significance must be between 0 and 0.5, got "
                              f"{self.consistency_significance}")
-        for name in ("nominal_error_mm", "consistency_floor_mm", "robot_repeatability_mm"):
+        for name in ("nominal_error_mm", "consistency_floor_mm", "robot_repeatability_mm",
+                     "arm_accuracy_mm"):
             if getattr(self, name) < 0.0:
                 raise ValueError(f"{name} must not be negative, got {getattr(self, name)}")
 

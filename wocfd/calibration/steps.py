@@ -407,6 +407,72 @@ def vtcp_covariance(observations: list[Observation], camera: LocalCamera,
     return (n @ (noise.T @ noise) @ n)[3:, 3:]
 
 
+def arm_error_gains(anchor_obs: list[Observation], anchor_weights: np.ndarray,
+                    points_obs: list[list[Observation]], points_weights: list[np.ndarray],
+                    camera: LocalCamera,
+                    reference_R: np.ndarray, depth_prior_sigma_mm: float,
+                    same_rad: float = math.radians(1.0)
+                    ) -> tuple[list[np.ndarray], np.ndarray, float]:
+    """How an arm whose error depends on its pose moves the run's points: every flange
+    orientation of the run other than ``reference_R`` (view 1's) is a group whose images all
+    see the flange off by one b_g (base frame, 3 per group); the anchor's least squares carries
+    them into the virtual TCP, each point's into the point. Returns one 3 x 3G gain per point
+    (through its own images and through the virtual TCP), the virtual TCP's (3 x 3G), and the
+    weighted chi2 (px^2) that this error adds to the residuals per mm^2 of its variance (the
+    residuals show a part of it; the rest, a group's common b moving every point alike, they
+    cannot show, so its size is a configured prior, ``arm_accuracy_mm``)."""
+    groups: list[np.ndarray] = []
+
+    def group(r: np.ndarray) -> int:
+        if geometry.rotation_angle(r.T @ reference_R) < same_rad:
+            return -1
+        for k, rg in enumerate(groups):
+            if geometry.rotation_angle(r.T @ rg) < same_rad:
+                return k
+        groups.append(r)
+        return len(groups) - 1
+
+    a_groups = [group(o.base_T_flange[:3, :3]) for o in anchor_obs]
+    p_groups = [[group(o.base_T_flange[:3, :3]) for o in obs] for obs in points_obs]
+    m = 3 * len(groups)
+
+    def rhs(obs, weights, gs):
+        # an image taken with the flange really at t + b sees the point at X - b
+        out = np.zeros((2 * len(obs), m))
+        for i, (o, wk, g) in enumerate(zip(obs, weights, gs)):
+            if g >= 0:
+                out[2 * i:2 * i + 2, 3 * g:3 * g + 3] = -wk * point_jacobian(
+                    o.base_T_flange[:3, :3], camera)
+        return out
+
+    vtcp = np.zeros((3, m))
+    if anchor_obs:
+        axis = camera.sight
+        first = anchor_obs[0].base_T_flange
+        rows = [wk * np.hstack(observation_rows(o, camera)[:2])
+                for o, wk in zip(anchor_obs, anchor_weights)]
+        rows.append(1e3 * np.hstack([axis @ first[:3, :3].T, -axis])[None, :])
+        rows.append(np.hstack([np.zeros(3), axis])[None, :] / depth_prior_sigma_mm)
+        a = np.vstack(rows)
+        d = np.vstack([rhs(anchor_obs, anchor_weights, a_groups), np.zeros((2, m))])
+        sol = np.linalg.lstsq(a, d, rcond=None)[0]
+        vtcp = sol[3:]
+        n = 2 * len(anchor_obs)
+        response = float(np.sum((a[:n] @ sol - d[:n]) ** 2))
+    else:
+        response = 0.0
+    gains = []
+    for obs, weights, gs in zip(points_obs, points_weights, p_groups):
+        a = np.vstack([wk * point_jacobian(o.base_T_flange[:3, :3], camera)
+                       for o, wk in zip(obs, weights)])
+        # the images' equations with the virtual TCP moved by vtcp @ b: rhs + w J_F (vtcp @ b)
+        d = rhs(obs, weights, gs) + np.vstack([wk * camera.jacobian @ vtcp for wk in weights])
+        x = np.linalg.lstsq(a, d, rcond=None)[0]
+        response += float(np.sum((a @ x - d) ** 2))
+        gains.append(x)
+    return gains, vtcp, response
+
+
 # --- step E: the frame -----------------------------------------------------------------------
 
 def pooled_noise(chi2: float, dof: int, prior_px: float, confidence: float) -> float:

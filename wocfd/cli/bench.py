@@ -46,6 +46,9 @@ def register(subparsers) -> None:
     p.add_argument("--accept", nargs=2, type=float, metavar=("MM", "DEG"),
                    help="with --world realistic: the acceptance gates max_uncertainty_mm and "
                         "max_uncertainty_deg (default: the calibration's defaults)")
+    p.add_argument("--arm-accuracy", type=float, default=0.0, metavar="MM",
+                   help="with --world realistic: calibration.arm_accuracy_mm, the arm's "
+                        "pose-dependent error the bound assumes (default 0)")
     p.set_defaults(func=run)
 
 
@@ -417,18 +420,21 @@ def run_realistic(args: argparse.Namespace) -> int:
     if args.jobs > 1:
         with ProcessPoolExecutor(args.jobs) as pool:
             runs = [r for rows in pool.map(realistic_bench.run_scene, seeds,
-                                           ["improved"] * len(seeds), [accept] * len(seeds))
+                                           ["improved"] * len(seeds), [accept] * len(seeds),
+                                           [args.arm_accuracy] * len(seeds))
                     for r in rows]
     else:
         runs = []
         for k, seed in enumerate(seeds, 1):
-            rows = realistic_bench.run_scene(seed, "improved", accept)
+            rows = realistic_bench.run_scene(seed, "improved", accept, args.arm_accuracy)
             runs += rows
             print(f"wocfd bench: {k}/{len(seeds)} realistic scene {seed}: "
                   + ", ".join(f"{r['run']} {r['outcome']}" for r in rows),
                   file=sys.stderr, flush=True)
     wall = time.perf_counter() - t0
     gates = f" --accept {accept[0]:g} {accept[1]:g}" if accept else ""
+    if args.arm_accuracy:
+        gates += f" --arm-accuracy {args.arm_accuracy:g}"
     print(f"wocfd bench --world realistic --scenes {args.scenes} --seed {args.seed}{gates}"
           f" ({wall:.0f} s wall)\n")
     print(realistic_bench.report(runs))
