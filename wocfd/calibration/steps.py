@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import geometry
+from .identity import chi2_quantile
 
 _S = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
@@ -406,7 +407,81 @@ def vtcp_covariance(observations: list[Observation], camera: LocalCamera,
     return (n @ (noise.T @ noise) @ n)[3:, 3:]
 
 
+def arm_error_gains(anchor_obs: list[Observation], anchor_weights: np.ndarray,
+                    points_obs: list[list[Observation]], points_weights: list[np.ndarray],
+                    camera: LocalCamera,
+                    reference_R: np.ndarray, depth_prior_sigma_mm: float,
+                    same_rad: float = math.radians(1.0)
+                    ) -> tuple[list[np.ndarray], np.ndarray, float]:
+    """How an arm whose error depends on its pose moves the run's points: every flange
+    orientation of the run other than ``reference_R`` (view 1's) is a group whose images all
+    see the flange off by one b_g (base frame, 3 per group); the anchor's least squares carries
+    them into the virtual TCP, each point's into the point. Returns one 3 x 3G gain per point
+    (through its own images and through the virtual TCP), the virtual TCP's (3 x 3G), and the
+    weighted chi2 (px^2) that this error adds to the residuals per mm^2 of its variance (the
+    residuals show a part of it; the rest, a group's common b moving every point alike, they
+    cannot show, so its size is a configured prior, ``arm_accuracy_mm``)."""
+    groups: list[np.ndarray] = []
+
+    def group(r: np.ndarray) -> int:
+        if geometry.rotation_angle(r.T @ reference_R) < same_rad:
+            return -1
+        for k, rg in enumerate(groups):
+            if geometry.rotation_angle(r.T @ rg) < same_rad:
+                return k
+        groups.append(r)
+        return len(groups) - 1
+
+    a_groups = [group(o.base_T_flange[:3, :3]) for o in anchor_obs]
+    p_groups = [[group(o.base_T_flange[:3, :3]) for o in obs] for obs in points_obs]
+    m = 3 * len(groups)
+
+    def rhs(obs, weights, gs):
+        # an image taken with the flange really at t + b sees the point at X - b
+        out = np.zeros((2 * len(obs), m))
+        for i, (o, wk, g) in enumerate(zip(obs, weights, gs)):
+            if g >= 0:
+                out[2 * i:2 * i + 2, 3 * g:3 * g + 3] = -wk * point_jacobian(
+                    o.base_T_flange[:3, :3], camera)
+        return out
+
+    vtcp = np.zeros((3, m))
+    if anchor_obs:
+        axis = camera.sight
+        first = anchor_obs[0].base_T_flange
+        rows = [wk * np.hstack(observation_rows(o, camera)[:2])
+                for o, wk in zip(anchor_obs, anchor_weights)]
+        rows.append(1e3 * np.hstack([axis @ first[:3, :3].T, -axis])[None, :])
+        rows.append(np.hstack([np.zeros(3), axis])[None, :] / depth_prior_sigma_mm)
+        a = np.vstack(rows)
+        d = np.vstack([rhs(anchor_obs, anchor_weights, a_groups), np.zeros((2, m))])
+        sol = np.linalg.lstsq(a, d, rcond=None)[0]
+        vtcp = sol[3:]
+        n = 2 * len(anchor_obs)
+        response = float(np.sum((a[:n] @ sol - d[:n]) ** 2))
+    else:
+        response = 0.0
+    gains = []
+    for obs, weights, gs in zip(points_obs, points_weights, p_groups):
+        a = np.vstack([wk * point_jacobian(o.base_T_flange[:3, :3], camera)
+                       for o, wk in zip(obs, weights)])
+        # the images' equations with the virtual TCP moved by vtcp @ b: rhs + w J_F (vtcp @ b)
+        d = rhs(obs, weights, gs) + np.vstack([wk * camera.jacobian @ vtcp for wk in weights])
+        x = np.linalg.lstsq(a, d, rcond=None)[0]
+        response += float(np.sum((a @ x - d) ** 2))
+        gains.append(x)
+    return gains, vtcp, response
+
+
 # --- step E: the frame -----------------------------------------------------------------------
+
+def pooled_noise(chi2: float, dof: int, prior_px: float, confidence: float) -> float:
+    """The per-image noise (px) that residuals summing to ``chi2`` (px^2, at unit weight) over
+    ``dof`` degrees of freedom show, at ``confidence`` (``chi2`` over the chi-square quantile
+    1 - confidence; 0.5: the median), or ``prior_px`` when that is larger."""
+    seen = math.sqrt(chi2 / chi2_quantile(dof, confidence)) if dof > 0 else 0.0
+    return max(seen, prior_px)
+
 
 def frame_uncertainty(nominal_points: np.ndarray, measured_points: np.ndarray,
                       covariances: list[np.ndarray], use_three_points: bool,
@@ -415,20 +490,21 @@ def frame_uncertainty(nominal_points: np.ndarray, measured_points: np.ndarray,
                       shared_covariance: np.ndarray | None = None) -> tuple[float, float]:
     """95th percentile of the frame's position (mm) and orientation (rad) error when the
     points scatter with their covariances (Monte Carlo through the same frame fit). With
-    ``shared`` (one 3x3 gain per point) and ``shared_covariance``, one common error d ~
+    ``shared`` (one 3xm gain per point) and ``shared_covariance`` (m x m), one common error d ~
     N(0, shared_covariance) per sample also moves point k by ``shared[k] @ d`` (the virtual
-    TCP's error, which every point carries)."""
+    TCP's error, which every point carries; a view's common error)."""
     rng = np.random.default_rng(seed)
     p = np.asarray(measured_points, dtype=float)
     base = fit_work_object_frame(nominal_points, p, use_three_points)[0]
     chol = [np.linalg.cholesky(c + 1e-12 * np.eye(3)) for c in covariances]
     common = None if shared_covariance is None else \
-        np.linalg.cholesky(np.asarray(shared_covariance) + 1e-12 * np.eye(3))
+        np.linalg.cholesky(np.asarray(shared_covariance) +
+                           1e-12 * np.eye(len(shared_covariance)))
     pos, ang = [], []
     for _ in range(samples):
         noisy = np.array([pi + li @ rng.standard_normal(3) for pi, li in zip(p, chol)])
         if common is not None:
-            d = common @ rng.standard_normal(3)
+            d = common @ rng.standard_normal(len(common))
             noisy = noisy + np.array([g @ d for g in shared])
         frame = fit_work_object_frame(nominal_points, noisy, use_three_points)[0]
         d_pos, d_ang = geometry.pose_distance(frame, base)
