@@ -196,6 +196,37 @@ def test_no_cors_and_a_content_security_policy(cell):
     assert status == 405 and "Access-Control-Allow-Origin" not in headers
 
 
+@pytest.mark.parametrize("path", ["/status", "/api/v1/status", "/api/v1/runs", "/metrics",
+                                  "/api/v1/camera/frame"])
+def test_a_request_for_another_host_name_is_refused(cell, path):
+    """DNS rebinding: a page on another site whose name resolves to 127.0.0.1 reaches this
+    port with its own name in Host; it gets nothing, not even the status."""
+    _, web = cell
+    for host in ("rebind.attacker.example", f"rebind.attacker.example:{web.port}",
+                 "localhost.attacker.example", "127.0.0.1.nip.io"):
+        status, headers, body = web.request("GET", path, headers={"Host": host})
+        assert status == 403 and b"web.hosts" in body, (host, body[:200])
+        assert "script-src 'self'" in headers["Content-Security-Policy"]
+
+
+def test_an_action_for_another_host_name_is_refused_and_not_run(cell):
+    daemon, web = cell
+    web.wait_status(lambda s: s["state"] in ("IDLE", "DONE"))
+    status, _, body = web.request("POST", "/api/v1/work-objects/1/calibrate", {},
+                                  {**BEARER, "Host": "rebind.attacker.example"})
+    assert status == 403 and b"web.hosts" in body
+    assert daemon.ask("STATUS") != "OK,STATUS,BUSY,CAL,1"
+    assert "Host 'rebind.attacker.example' is not this page's name" in daemon.log
+
+
+def test_localhost_and_the_loopback_addresses_are_this_pages_names(cell):
+    _, web = cell
+    for host in (f"127.0.0.1:{web.port}", f"localhost:{web.port}", "LOCALHOST.", "[::1]",
+                 f"[::1]:{web.port}"):
+        assert web.request("GET", "/api/v1/status", headers={"Host": host})[0] == 200, host
+    assert web.request("GET", "/api/v1/status", headers={"Host": ""})[0] in (400, 403)
+
+
 def test_every_page_is_served(cell):
     _, web = cell
     for path in ("/", "/camera", "/status", "/work-objects", "/work-objects/1", "/runs",
@@ -250,7 +281,7 @@ def test_a_read_only_page_behind_the_allowlist(tmp_path):
                                            "x_axis": {"name": "x", "xyz": [180, 0, 0]},
                                            "xy_plane": {"name": "y", "xyz": [0, 120, 0]}}}],
               "state_dir": str(tmp_path / "state"),
-              "server": {"allow": ["127.0.0.2/32"]}}
+              "server": {"allow": ["127.0.0.2/32"]}, "web": {"hosts": ["cell-7.plant.example"]}}
     path = tmp_path / "wocfd.yaml"
     path.write_text(yaml.safe_dump(config))
     daemon = DaemonProcess(tmp_path, "--config", str(path)).start()
@@ -262,6 +293,10 @@ def test_a_read_only_page_behind_the_allowlist(tmp_path):
         status, _, body = allowed.request("POST", "/api/v1/abort", {}, BEARER)
         assert status == 403 and b"read-only" in body
         assert allowed.request("POST", "/api/v1/session", {"token": TOKEN})[0] == 403
+        named = {"Host": f"Cell-7.plant.example:{daemon.web_port}"}  # web.hosts
+        assert allowed.request("GET", "/api/v1/status", headers=named)[0] == 200
+        assert allowed.request("GET", "/api/v1/status",
+                               headers={"Host": "cell-8.plant.example"})[0] == 403
         assert "refused 127.0.0.1: not in the allowed networks" in daemon.log
     finally:
         assert daemon.stop() == 0
@@ -280,6 +315,11 @@ def test_actions_on_a_public_address_need_a_token():
     assert parse_config({**base, "web": {"bind": "0.0.0.0", "token": TOKEN}}, "c").web.token
     with pytest.raises(ConfigError, match="web.token"):
         parse_config({**base, "web": {"token": "short"}}, "cell.yaml")
+    assert parse_config({**base, "web": {"hosts": ["cell-7.plant.example"]}},
+                        "c").web.hosts == ("cell-7.plant.example",)
+    for bad in (["http://cell-7"], ["cell-7:8020"], "cell-7", [""]):
+        with pytest.raises(ConfigError, match="web.hosts"):
+            parse_config({**base, "web": {"hosts": bad}}, "cell.yaml")
 
 
 def test_the_diagram_lays_out_a_table_with_a_loop():

@@ -26,7 +26,8 @@ class Http:
                 hdrs.setdefault("Content-Type", "application/json")
             if self.cookies:
                 hdrs.setdefault("Cookie", "; ".join(f"{k}={v}" for k, v in self.cookies.items()))
-            conn.putrequest(method, path, skip_accept_encoding=True)
+            conn.putrequest(method, path, skip_accept_encoding=True,
+                            skip_host=any(k.lower() == "host" for k in hdrs))
             for key, value in hdrs.items():
                 conn.putheader(key, value)
             if body is not None:

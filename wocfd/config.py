@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import ipaddress
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -79,6 +80,10 @@ class ServerConfig:
         return TERMINATORS[self.terminator]
 
 
+_HOST_NAME = re.compile(r"(?=.{1,253}\Z)[A-Za-z0-9]([A-Za-z0-9-]{0,62}[A-Za-z0-9])?"
+                        r"(\.[A-Za-z0-9]([A-Za-z0-9-]{0,62}[A-Za-z0-9])?)*\.?")
+
+
 @dataclass(frozen=True)
 class WebConfig:
     """The web page, HTTP API and metrics (docs/http.md). The actions (CAL, VERIFY, ABORT) need
@@ -89,6 +94,9 @@ class WebConfig:
     port: int = DEFAULT_WEB_PORT
     token: str = ""
     actions: bool = True
+    #: the names (besides localhost and the addresses) the page answers to in the Host header:
+    #: the cell's DNS name, a reverse proxy's; any other name is refused (DNS rebinding)
+    hosts: tuple[str, ...] = ()
 
     def __post_init__(self):
         if not 0 <= self.port <= 65535:
@@ -97,6 +105,10 @@ class WebConfig:
             ipaddress.ip_address(self.bind)
         except ValueError:
             raise ValueError(f"bind must be an IP address, got {self.bind!r}") from None
+        for name in self.hosts:
+            if not isinstance(name, str) or not _HOST_NAME.fullmatch(name):
+                raise ValueError(f"hosts: {name!r} is not a host name (letters, digits, '-' "
+                                 "and '.', no port, no scheme)")
         if self.token and (len(self.token) < 12 or not self.token.isprintable()
                            or " " in self.token):
             raise ValueError("token must be at least 12 printable characters without spaces")

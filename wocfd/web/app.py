@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import hmac
+import ipaddress
 import json
 import logging
 import re
@@ -63,6 +64,32 @@ _HTTP_STATUS = {ErrorCode.WRONG_ARGUMENT_COUNT: 400, ErrorCode.INVALID_ARGUMENT:
                 ErrorCode.STORE_UNREADABLE: 500, ErrorCode.INTERNAL: 500}
 
 
+def host_allowed(host: str | None, bind: str, names=()) -> bool:
+    """Whether a request's ``Host`` header names this page: ``localhost``, the bind address,
+    a loopback address (any address when bound to all of them), or one of ``names``
+    (``web.hosts``); a port is ignored. Anything else is refused: a page on another site
+    whose DNS name an attacker points at 127.0.0.1 (DNS rebinding) sends its own name."""
+    if not host:
+        return False
+    if host.startswith("["):  # [v6]:port
+        name, bracket, rest = host[1:].partition("]")
+        if not bracket or (rest and not (rest[0] == ":" and rest[1:].isdigit())):
+            return False
+    else:
+        name, colon, port = host.rpartition(":")
+        if not colon:
+            name = port
+        elif not port.isdigit() or ":" in name:
+            return False
+    name = name.lower().removesuffix(".")
+    try:
+        address = ipaddress.ip_address(name)
+    except ValueError:
+        return name == "localhost" or name in {n.lower().removesuffix(".") for n in names}
+    bound = ipaddress.ip_address(bind)
+    return address == bound or address.is_loopback or bound.is_unspecified
+
+
 def error_response(status: int, text: str, code: str | None = None) -> web.Response:
     return web.json_response({"error": {"status": status, "code": code, "text": text}},
                              status=status)
@@ -82,16 +109,19 @@ class WebFace:
         self._frame_seq = 0
         self._frame_asked = 0.0
         self._watched_until = 0.0
-        self._tick: asyncio.Future | None = None
+        #: resolved (and replaced) when the status may have changed / a live frame arrived
+        self._status_tick: asyncio.Future | None = None
+        self._frame_tick: asyncio.Future | None = None
         self._streams: set[asyncio.Task] = set()
         self._summaries: dict[str, dict[str, Any]] = {}
+        self._refused_hosts: set[str | None] = set()
         self._static = {name: (resources.files(__package__) / "static" / name).read_bytes()
                         for name in STATIC}
 
     # lifecycle ------------------------------------------------------------------------------
     def build_app(self) -> web.Application:
         app = web.Application(client_max_size=MAX_BODY,
-                              middlewares=[self._guard, self._headers])
+                              middlewares=[self._headers, self._guard])
         r = app.router
         for page in PAGES:
             r.add_get(page, self.page)
@@ -116,7 +146,7 @@ class WebFace:
 
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
-        self._tick = loop.create_future()
+        self._status_tick, self._frame_tick = loop.create_future(), loop.create_future()
         self.daemon.listeners.append(self._on_daemon)
         self.runner = web.AppRunner(self.build_app(), access_log=None, shutdown_timeout=1.0)
         await self.runner.setup()
@@ -143,15 +173,17 @@ class WebFace:
 
     # the daemon's messages ------------------------------------------------------------------
     def _on_daemon(self, kind: str, body) -> None:
-        if kind == "frame":
+        loop = asyncio.get_running_loop()
+        if kind == "frame":  # wakes the frame waiters only: a frame changes no status
             self._frame_seq += 1
             self._frame = {**body, "seq": self._frame_seq}
             if time.monotonic() < self._watched_until:  # keep the frames coming
                 self._ask_frame()
-        elif kind == "job_finished":
-            asyncio.get_running_loop().run_in_executor(None, self._count_run, body.run_id,
-                                                       body.wobj)
-        tick, self._tick = self._tick, asyncio.get_running_loop().create_future()
+            tick, self._frame_tick = self._frame_tick, loop.create_future()
+        else:
+            if kind == "job_finished":
+                loop.run_in_executor(None, self._count_run, body.run_id, body.wobj)
+            tick, self._status_tick = self._status_tick, loop.create_future()
         if tick is not None and not tick.done():
             tick.set_result(None)
 
@@ -181,6 +213,14 @@ class WebFace:
         if not peer_allowed(peer, self.daemon.config.server.networks):
             log.warning("web: refused %s: not in the allowed networks", peer)
             return error_response(403, "your address is not in server.allow")
+        host = request.headers.get("Host")
+        if not host_allowed(host, self.cfg.bind, self.cfg.hosts):
+            if len(self._refused_hosts) < 32 and host not in self._refused_hosts:
+                self._refused_hosts.add(host)  # logged once each: a hostile page may retry
+                log.warning("web: refused %s: Host %r is not this page's name (web.hosts)",
+                            peer, host)
+            return error_response(403, f"Host {host!r} is not a name of this page; "
+                                       "add it to web.hosts in the configuration")
         if request.method == "OPTIONS":  # no CORS: there is no pre-flight to pass
             return error_response(405, "no cross-origin requests")
         try:
@@ -349,7 +389,7 @@ class WebFace:
                     await response.write(b": keep-alive\n\n")
                     quiet = time.monotonic()
                 try:
-                    await asyncio.wait_for(asyncio.shield(self._tick), 1.0)
+                    await asyncio.wait_for(asyncio.shield(self._status_tick), 1.0)
                 except TimeoutError:
                     pass
         except (ConnectionError, asyncio.CancelledError):
@@ -392,7 +432,7 @@ class WebFace:
                 self._ask_frame()
             wait = min(deadline, self._frame_asked + FRAME_RETRY_S) - now
             try:
-                await asyncio.wait_for(asyncio.shield(self._tick), max(wait, 0.01))
+                await asyncio.wait_for(asyncio.shield(self._frame_tick), max(wait, 0.01))
             except TimeoutError:
                 pass
 
