@@ -66,10 +66,13 @@ def summary(name: str, values: list[float]) -> str:
             f"max={max(values):.2f} ms")
 
 
-def open_browser(web_port: int, nice: int = 0):
+def open_browser(web_port: int, nice: int = 0, own_session: bool = True):
     """Headless Chromium with the status page and the live camera open, each in a window;
     ``nice`` > 0 runs the browser at that lower CPU priority (as if it were on another
-    machine: the daemon gets the CPU first)."""
+    machine: the daemon gets the CPU first). ``own_session``: in a session of its own, so in
+    a scheduling group (Linux autogroup) of its own, as a browser a person starts is; in this
+    script's session it would share a group with the STATUS pollers and delay *their*
+    wake-ups, which is the client's latency, not the daemon's."""
     import os
     import shutil
 
@@ -86,10 +89,11 @@ def open_browser(web_port: int, nice: int = 0):
                 f"--user-data-dir={profile}", "--window-size=1280,900"):
         options.add_argument(arg)
     driver_path = shutil.which("chromedriver")
-    if nice > 0:
-        wrapper = os.path.join(profile, "chromedriver-niced")
+    if nice > 0 or own_session:
+        wrapper = os.path.join(profile, "chromedriver-wrapped")
         with open(wrapper, "w") as fh:
-            fh.write(f"#!/bin/sh\nexec nice -n {int(nice)} {driver_path} \"$@\"\n")
+            fh.write(f"#!/bin/sh\nexec {'setsid ' if own_session else ''}"
+                     f"nice -n {int(nice)} {driver_path} \"$@\"\n")
         os.chmod(wrapper, 0o755)
         driver_path = wrapper
     driver = webdriver.Chrome(service=Service(driver_path), options=options)
@@ -108,6 +112,46 @@ def cpu_s(pid: int | None) -> float:
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
     except (OSError, TypeError, IndexError, ValueError):
         return 0.0
+
+
+def descendants(pid: int) -> list[int]:
+    """``pid`` and every process below it (the browser: chromedriver and Chromium's processes)."""
+    import os
+    parents = {}
+    for name in os.listdir("/proc"):
+        if name.isdigit():
+            try:
+                with open(f"/proc/{name}/stat") as fh:
+                    parents[int(name)] = int(fh.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                pass
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        todo += [c for c, parent in parents.items() if parent == p]
+    return out
+
+
+def schedstat(pid: int | None, tid: int | None = None) -> tuple[float, float, int]:
+    """(seconds on a CPU, seconds waiting for one, time slices) of a thread (``tid``) or of
+    every thread of ``pid`` (Linux ``schedstat``); zeros when it is gone."""
+    import os
+    tids = [tid] if tid is not None else []
+    if tid is None:
+        try:
+            tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+        except (OSError, TypeError):
+            return 0.0, 0.0, 0
+    run = wait = slices = 0
+    for t in tids:
+        try:
+            with open(f"/proc/{pid}/task/{t}/schedstat") as fh:
+                a, b, c = fh.read().split()
+        except (OSError, ValueError):
+            continue
+        run, wait, slices = run + int(a), wait + int(b), slices + int(c)
+    return run / 1e9, wait / 1e9, slices
 
 
 def camera_fps(driver) -> str:
@@ -129,6 +173,9 @@ def main() -> int:
                         help="a headless Chromium watches the status page and the live camera")
     parser.add_argument("--browser-nice", type=int, default=0, metavar="N",
                         help="run that browser at nice N (a stand-in for a browser elsewhere)")
+    parser.add_argument("--browser-same-session", action="store_true",
+                        help="start that browser in this script's session (the pollers' "
+                             "scheduling group) instead of a session of its own")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="wocfd-bench-") as tmp:
         serve = ["--sim", "--state-dir", str(Path(tmp) / "state")]
@@ -137,7 +184,8 @@ def main() -> int:
         daemon = DaemonProcess(Path(tmp), *serve).start()
         try:
             daemon.wait_status(lambda r: r == "OK,STATUS,IDLE", timeout=60)
-            browser = open_browser(daemon.web_port, args.browser_nice) if args.browser else None
+            browser = (open_browser(daemon.web_port, args.browser_nice,
+                                    not args.browser_same_session) if args.browser else None)
             stop = threading.Event()
             busy: list[float] = []
             other: list[float] = []
@@ -152,9 +200,20 @@ def main() -> int:
             for t in pollers:
                 t.start()
             pids = {"daemon": daemon.proc.pid, "worker": daemon.worker_pid}
+            import os
+            bpids = descendants(browser[0].service.process.pid) if browser else []
             cpu0 = {name: cpu_s(pid) for name, pid in pids.items()}
+            b0 = sum(cpu_s(p) for p in bpids)
+            loop0 = schedstat(daemon.proc.pid, daemon.proc.pid)
+            me0 = schedstat(os.getpid())
             time.sleep(args.seconds)
             cpu = {name: cpu_s(pid) - cpu0[name] for name, pid in pids.items()}
+            if browser:
+                cpu["browser"] = sum(cpu_s(p) for p in bpids) - b0
+            loop1 = schedstat(daemon.proc.pid, daemon.proc.pid)
+            me1 = schedstat(os.getpid())
+            loop = [b - a for a, b in zip(loop0, loop1)]
+            me = [b - a for a, b in zip(me0, me1)]
             fps = camera_fps(browser[0]) if browser else ""
             stop.set()
             for t in pollers:
@@ -176,6 +235,10 @@ def main() -> int:
         print(summary("STATUS otherwise", other))
         print("CPU over the run: " + ", ".join(f"{name} {seconds:.1f} s" for name, seconds
                                                in cpu.items()))
+        print(f"daemon event-loop thread: on CPU {loop[0]:.2f} s, waiting for a CPU "
+              f"{loop[1]:.2f} s over {loop[2]} slices ({1000 * loop[1] / max(1, loop[2]):.2f} "
+              f"ms each); this client: on CPU {me[0]:.2f} s, waiting {me[1]:.2f} s "
+              f"({1000 * me[1] / max(1, me[2]):.2f} ms per slice)")
         if args.browser:
             print(f"browser (nice {args.browser_nice}): status page and live camera open; camera "
                   f"page at the end: {fps} fps")

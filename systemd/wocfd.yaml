@@ -104,6 +104,8 @@ web:
   port: 8020
   # token: change-me-0123456789  # enables CAL/VERIFY/ABORT on the page; without it: read-only
   actions: true
+  hosts: []                     # names besides localhost and the address (e.g. the cell's DNS
+                                # name); a request for any other Host is refused
 
 state_dir: /var/lib/wocfd       # results, history, camera calibrations, audit records
 log_level: info                 # debug, info, warning or error

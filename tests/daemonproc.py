@@ -138,7 +138,13 @@ class DaemonProcess:
         """SIGKILL to the daemon and its worker at once, like a power cut or systemd's
         final kill: nobody gets to finish a write."""
         if self.proc is not None and self.proc.poll() is None:
+            worker = self.worker_pid  # in a session of its own (wocfd/daemon.py)
             os.killpg(self.proc.pid, signal.SIGKILL)
+            if worker is not None:
+                try:
+                    os.kill(worker, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
             self.proc.wait(10)
 
     def kill(self) -> None:

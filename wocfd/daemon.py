@@ -112,9 +112,14 @@ class WorkerProcess:
         self._loop = asyncio.get_running_loop()
         ours, theirs = socket.socketpair()
         try:
+            # Its own session, so its own scheduling group (Linux autogroup): in one group the
+            # worker's busy core set the group's weight on every CPU, and the event loop, a
+            # few per cent of a core, got almost no share against another program's (a
+            # browser's) group, so STATUS waited for a CPU (docs/benchmarks.md, "Web page").
+            # It ignores SIGINT/SIGTERM anyway; it exits when the daemon's connection closes.
             self.proc = subprocess.Popen(
                 module_command("wocfd.worker", str(theirs.fileno())),
-                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
+                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, start_new_session=True)
         finally:
             theirs.close()
         self.conn = Connection(ours.detach())
