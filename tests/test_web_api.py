@@ -37,7 +37,7 @@ def cell(tmp_path_factory):
 @pytest.fixture(scope="module")
 def calibrated(cell):
     daemon, web = cell
-    web.wait_status(lambda s: s["state"] == "IDLE")
+    web.wait_status(lambda s: s["state"] in ("IDLE", "ERROR"))  # ERROR: the aborted run
     assert web.get("/api/v1/work-objects")["work_objects"][0]["current"] is None
     status, _, body = web.request("POST", "/api/v1/work-objects/1/calibrate", {"full": False},
                                   BEARER)
@@ -51,10 +51,35 @@ def calibrated(cell):
     return daemon, web, run_id, verify["run_id"]
 
 
+def test_verify_with_nothing_to_verify_is_the_command_ports_refusal(cell):
+    """Runs before anything calibrates this module's cell (``calibrated`` comes later)."""
+    _, web = cell
+    web.wait_status(lambda s: s["state"] == "IDLE")
+    assert web.get("/api/v1/work-objects/1")["current"] is None
+    refused = web.get_error("POST", "/api/v1/work-objects/1/verify", 409, headers=BEARER)
+    assert refused["code"] == "06" and "no result" in refused["text"]
+
+
+def test_an_abort_from_the_web_ends_the_run_as_aborted(cell):
+    daemon, web = cell
+    web.wait_status(lambda s: s["state"] in ("IDLE", "DONE", "ERROR"))
+    run_id = web.json("POST", "/api/v1/work-objects/1/calibrate", {"full": True}, BEARER,
+                      expect=202)["run_id"]
+    web.wait_status(lambda s: s["state"] == "BUSY" and s["percent"] > 0)
+    assert web.json("POST", "/api/v1/abort", {}, BEARER) == {"aborted": True}
+    done = web.wait_status(lambda s: s["state"] == "ERROR")
+    assert done["code"] == "12" and done["machine_state"] == "ABORTED"
+    [newest] = web.get("/api/v1/runs?limit=1")["runs"]
+    assert newest["run_id"] == run_id and newest["outcome"] == "ABORTED"
+    assert "ABORT from the web (127.0.0.1, token)" in newest["message"]
+    assert web.get("/api/v1/work-objects/1")["current"] is None  # nothing stored
+    assert web.request("GET", "/api/v1/runs?limit=x")[0] == 400
+
+
 def test_status_is_the_command_ports_status(cell):
     daemon, web = cell
-    doc = web.wait_status(lambda s: s["state"] == "IDLE")
-    assert doc["status_line"] == daemon.ask("STATUS") == "OK,STATUS,IDLE"
+    doc = web.wait_status(lambda s: s["state"] in ("IDLE", "ERROR"))
+    assert doc["status_line"] == daemon.ask("STATUS")
     assert doc["devices"]["robot"]["ready"] and doc["actions"] is True
     diagram = web.get("/api/v1/machine")
     ids = {n["id"] for n in diagram["nodes"]}
@@ -211,7 +236,7 @@ def test_a_request_for_another_host_name_is_refused(cell, path):
 
 def test_an_action_for_another_host_name_is_refused_and_not_run(cell):
     daemon, web = cell
-    web.wait_status(lambda s: s["state"] in ("IDLE", "DONE"))
+    web.wait_status(lambda s: s["state"] != "BUSY")
     status, _, body = web.request("POST", "/api/v1/work-objects/1/calibrate", {},
                                   {**BEARER, "Host": "rebind.attacker.example"})
     assert status == 403 and b"web.hosts" in body

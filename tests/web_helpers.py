@@ -47,6 +47,11 @@ class Http:
         assert status == expect, (status, data[:300])
         return json.loads(data)
 
+    def get_error(self, method: str, path: str, expect: int, body=None, headers=None) -> dict:
+        """The ``error`` object of a refusal with HTTP status ``expect``."""
+        return self.json(method, path, {} if body is None else body, headers,
+                         expect=expect)["error"]
+
     def get(self, path: str, expect: int = 200):
         return self.json("GET", path, expect=expect)
 

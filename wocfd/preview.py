@@ -18,13 +18,38 @@ def sharpness(grey: np.ndarray) -> float:
     """Variance of the Laplacian: grows as the image gets sharper (compare the same scene only)."""
     import cv2
 
-    return float(cv2.Laplacian(grey, cv2.CV_64F).var())
+    _, std = cv2.meanStdDev(cv2.Laplacian(grey, cv2.CV_64F))  # one pass in C, not numpy's two
+    return float(std[0, 0]) ** 2
 
 
 def contrast(grey: np.ndarray) -> float:
-    """The spread of grey levels, 98th minus 2nd percentile (0..255)."""
-    lo, hi = np.percentile(grey, (2.0, 98.0))
-    return float(hi - lo)
+    """The spread of grey levels, 98th minus 2nd percentile (0..255), as ``np.percentile``
+    gives it, from the histogram of an 8-bit image: a sort of a megapixel image cost more
+    than the rest of a live frame's figures."""
+    import cv2
+
+    if grey.dtype != np.uint8 or grey.ndim != 2:
+        lo, hi = np.percentile(grey, (2.0, 98.0))
+        return float(hi - lo)
+    if grey.size < 2 ** 24:  # calcHist counts in float32: exact below 2^24 per bin
+        histogram = cv2.calcHist([grey], [0], None, [256], [0, 256]).ravel().astype(np.int64)
+    else:
+        histogram = np.bincount(grey.ravel(), minlength=256)
+    cumulative = np.cumsum(histogram)
+    return _percentile(cumulative, 98.0) - _percentile(cumulative, 2.0)
+
+
+def _percentile(cumulative: np.ndarray, q: float) -> float:
+    """``np.percentile(values, q)`` (linear interpolation) from the values' cumulative
+    histogram: the order statistics either side of rank q/100 (n - 1), interpolated."""
+    rank = q / 100.0 * (int(cumulative[-1]) - 1)
+    below = int(math.floor(rank))
+    lo = int(np.searchsorted(cumulative, below, side="right"))
+    hi = int(np.searchsorted(cumulative, below + 1, side="right"))
+    t = rank - below
+    if t == 0.0:
+        return float(lo)
+    return hi - (hi - lo) * (1.0 - t) if t >= 0.5 else lo + (hi - lo) * t  # numpy's _lerp
 
 
 def detection_summary(detection: Any) -> dict[str, Any] | None:
