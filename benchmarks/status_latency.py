@@ -10,6 +10,9 @@ calibration) and of the others. Results: docs/benchmarks.md, "Command port".
 ``--browser`` adds a headless Chromium (Debian's ``chromium`` and ``chromium-driver``, through
 Selenium) with two windows on the web page: the status page (server-sent events, the step's
 images) and the live camera; it prints the frames per second the camera page counted.
+``--watcher`` instead makes the same requests as those two pages (two event streams, two
+live-frame loops) from a separate process without drawing anything: the daemon's side of a
+browser watching, without the browser's own CPU on the same cores.
 """
 
 from __future__ import annotations
@@ -97,6 +100,14 @@ def open_browser(web_port: int, nice: int = 0, own_session: bool = True):
         os.chmod(wrapper, 0o755)
         driver_path = wrapper
     driver = webdriver.Chrome(service=Service(driver_path), options=options)
+    if nice > 0 and own_session:
+        # nice orders threads within one scheduling group only; the browser's session is a
+        # group of its own, so its group gets the nice value too (raising it needs no rights)
+        try:
+            with open(f"/proc/{driver.service.process.pid}/autogroup", "w") as fh:
+                fh.write(str(int(nice)))
+        except OSError as err:
+            print(f"browser: autogroup nice not set: {err}")
     driver.get(f"http://127.0.0.1:{web_port}/status")
     driver.switch_to.new_window("window")
     driver.get(f"http://127.0.0.1:{web_port}/camera")
@@ -112,6 +123,40 @@ def cpu_s(pid: int | None) -> float:
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
     except (OSError, TypeError, IndexError, ValueError):
         return 0.0
+
+
+def watcher(web_port: int, frame_loops: int = 2, streams: int = 2) -> None:
+    """What the status page and the camera page ask of the daemon, without a browser: the
+    event streams read line by line and live frames fetched one after another (long poll
+    ``?after=SEQ``), until killed. Runs in a process of its own."""
+    import http.client
+    import json
+
+    def stream() -> None:
+        conn = http.client.HTTPConnection("127.0.0.1", web_port)
+        conn.request("GET", "/api/v1/events")
+        response = conn.getresponse()
+        while response.readline():
+            pass
+
+    def frames() -> None:
+        conn = http.client.HTTPConnection("127.0.0.1", web_port)
+        seq = 0
+        while True:
+            conn.request("GET", f"/api/v1/camera/frame?after={seq}")
+            response = conn.getresponse()
+            response.read()
+            if response.status == 200:
+                seq = json.loads(response.headers["X-Wocfd-Frame"])["seq"]
+            else:
+                time.sleep(1.0)
+
+    threads = [threading.Thread(target=stream, daemon=True) for _ in range(streams)]
+    threads += [threading.Thread(target=frames, daemon=True) for _ in range(frame_loops)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
 
 
 def descendants(pid: int) -> list[int]:
@@ -173,6 +218,8 @@ def main() -> int:
                         help="a headless Chromium watches the status page and the live camera")
     parser.add_argument("--browser-nice", type=int, default=0, metavar="N",
                         help="run that browser at nice N (a stand-in for a browser elsewhere)")
+    parser.add_argument("--watcher", action="store_true",
+                        help="the status and camera pages' requests from a process, no browser")
     parser.add_argument("--browser-same-session", action="store_true",
                         help="start that browser in this script's session (the pollers' "
                              "scheduling group) instead of a session of its own")
@@ -186,6 +233,12 @@ def main() -> int:
             daemon.wait_status(lambda r: r == "OK,STATUS,IDLE", timeout=60)
             browser = (open_browser(daemon.web_port, args.browser_nice,
                                     not args.browser_same_session) if args.browser else None)
+            watching = None
+            if args.watcher:
+                import multiprocessing
+                watching = multiprocessing.get_context("spawn").Process(
+                    target=watcher, args=(daemon.web_port,), daemon=True)
+                watching.start()
             stop = threading.Event()
             busy: list[float] = []
             other: list[float] = []
@@ -204,12 +257,15 @@ def main() -> int:
             bpids = descendants(browser[0].service.process.pid) if browser else []
             cpu0 = {name: cpu_s(pid) for name, pid in pids.items()}
             b0 = sum(cpu_s(p) for p in bpids)
+            w0 = cpu_s(watching.pid) if watching is not None else 0.0
             loop0 = schedstat(daemon.proc.pid, daemon.proc.pid)
             me0 = schedstat(os.getpid())
             time.sleep(args.seconds)
             cpu = {name: cpu_s(pid) - cpu0[name] for name, pid in pids.items()}
             if browser:
                 cpu["browser"] = sum(cpu_s(p) for p in bpids) - b0
+            if watching is not None:
+                cpu["watcher"] = cpu_s(watching.pid) - w0
             loop1 = schedstat(daemon.proc.pid, daemon.proc.pid)
             me1 = schedstat(os.getpid())
             loop = [b - a for a, b in zip(loop0, loop1)]
@@ -220,6 +276,8 @@ def main() -> int:
                 t.join(30)
             if not args.idle:
                 cal.join(600)
+            if watching is not None:
+                watching.kill()
             if browser:
                 browser[0].quit()
                 import shutil

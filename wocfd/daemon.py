@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import gc
 import logging
 import os
 import signal
@@ -643,6 +644,11 @@ class Daemon:
                               self.config.web.bind, self.config.web.port, err)
                     self.web = None
             self.faces = await start_faces(self)
+            # What start-up loaded (modules, config, the web app) lives as long as the daemon:
+            # out of the collector's sight, a full collection no longer walks it (measured:
+            # 85-100 ms with the event loop stopped, now and then; docs/benchmarks.md)
+            gc.collect()
+            gc.freeze()
             interval = watchdog_interval_s()
             if interval:
                 tasks.append(asyncio.create_task(self._watchdog(interval), name="watchdog"))
