@@ -227,6 +227,8 @@ def test_verify_from_the_page_draws_the_drift_plot(browser, cell, shots):
     assert sorted(p.tag_name for p in points) == ["circle", "rect", "rect"]
     assert plot.size["width"] > 300 and plot.size["height"] > 100
     assert "mm" in browser.find_element(By.ID, "current-frame").text
+    history = browser.find_element(By.ID, "history").text  # how each frame was measured
+    assert "points only" in history and "full" in history, history
     screenshot(browser, shots, "work-object")
 
 

@@ -334,9 +334,11 @@ async function workObjectsPage(main, id) {
       el("div", { class: "card", id: "current-frame" }, el("h2", {}, "Current frame"),
         w.current ? frameFacts(w.current) : el("p", { class: "muted" }, "not calibrated yet"))),
     el("h2", {}, "History"),
-    el("table", { id: "history" }, el("tr", {}, ["measured", "x, y, z (mm)", "roll, pitch, yaw (deg)", "uncertainty (mm)", "run"].map(h => el("th", {}, h))),
-      w.history.map(h => el("tr", {}, el("td", {}, when(h.time_utc)), el("td", { class: "num" }, vec(h.xyz_mm, 3)),
+    el("table", { id: "history" }, el("tr", {}, ["measured", "how", "x, y, z (mm)", "roll, pitch, yaw (deg)", "uncertainty (mm)", "residual (mm)", "run"].map(h => el("th", {}, h))),
+      w.history.map(h => el("tr", {}, el("td", {}, when(h.time_utc)),
+        el("td", {}, h.camera_calibration_reused ? "points only" : "full"), el("td", { class: "num" }, vec(h.xyz_mm, 3)),
         el("td", { class: "num" }, vec(h.rpy_deg, 4)), el("td", { class: "num" }, fmt(h.uncertainty_mm)),
+        el("td", { class: "num" }, fmt(h.residual_mm)),
         el("td", {}, el("a", { href: `/runs/${h.run_id}` }, h.run_id))))));
 }
 
