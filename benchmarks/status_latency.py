@@ -10,6 +10,9 @@ calibration) and of the others. Results: docs/benchmarks.md, "Command port".
 ``--browser`` adds a headless Chromium (Debian's ``chromium`` and ``chromium-driver``, through
 Selenium) with two windows on the web page: the status page (server-sent events, the step's
 images) and the live camera; it prints the frames per second the camera page counted.
+``--watcher`` instead makes the same requests as those two pages (two event streams, two
+live-frame loops) from a separate process without drawing anything: the daemon's side of a
+browser watching, without the browser's own CPU on the same cores.
 """
 
 from __future__ import annotations
@@ -66,10 +69,13 @@ def summary(name: str, values: list[float]) -> str:
             f"max={max(values):.2f} ms")
 
 
-def open_browser(web_port: int, nice: int = 0):
+def open_browser(web_port: int, nice: int = 0, own_session: bool = True):
     """Headless Chromium with the status page and the live camera open, each in a window;
     ``nice`` > 0 runs the browser at that lower CPU priority (as if it were on another
-    machine: the daemon gets the CPU first)."""
+    machine: the daemon gets the CPU first). ``own_session``: in a session of its own, so in
+    a scheduling group (Linux autogroup) of its own, as a browser a person starts is; in this
+    script's session it would share a group with the STATUS pollers and delay *their*
+    wake-ups, which is the client's latency, not the daemon's."""
     import os
     import shutil
 
@@ -86,13 +92,22 @@ def open_browser(web_port: int, nice: int = 0):
                 f"--user-data-dir={profile}", "--window-size=1280,900"):
         options.add_argument(arg)
     driver_path = shutil.which("chromedriver")
-    if nice > 0:
-        wrapper = os.path.join(profile, "chromedriver-niced")
+    if nice > 0 or own_session:
+        wrapper = os.path.join(profile, "chromedriver-wrapped")
         with open(wrapper, "w") as fh:
-            fh.write(f"#!/bin/sh\nexec nice -n {int(nice)} {driver_path} \"$@\"\n")
+            fh.write(f"#!/bin/sh\nexec {'setsid ' if own_session else ''}"
+                     f"nice -n {int(nice)} {driver_path} \"$@\"\n")
         os.chmod(wrapper, 0o755)
         driver_path = wrapper
     driver = webdriver.Chrome(service=Service(driver_path), options=options)
+    if nice > 0 and own_session:
+        # nice orders threads within one scheduling group only; the browser's session is a
+        # group of its own, so its group gets the nice value too (raising it needs no rights)
+        try:
+            with open(f"/proc/{driver.service.process.pid}/autogroup", "w") as fh:
+                fh.write(str(int(nice)))
+        except OSError as err:
+            print(f"browser: autogroup nice not set: {err}")
     driver.get(f"http://127.0.0.1:{web_port}/status")
     driver.switch_to.new_window("window")
     driver.get(f"http://127.0.0.1:{web_port}/camera")
@@ -108,6 +123,80 @@ def cpu_s(pid: int | None) -> float:
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
     except (OSError, TypeError, IndexError, ValueError):
         return 0.0
+
+
+def watcher(web_port: int, frame_loops: int = 2, streams: int = 2) -> None:
+    """What the status page and the camera page ask of the daemon, without a browser: the
+    event streams read line by line and live frames fetched one after another (long poll
+    ``?after=SEQ``), until killed. Runs in a process of its own."""
+    import http.client
+    import json
+
+    def stream() -> None:
+        conn = http.client.HTTPConnection("127.0.0.1", web_port)
+        conn.request("GET", "/api/v1/events")
+        response = conn.getresponse()
+        while response.readline():
+            pass
+
+    def frames() -> None:
+        conn = http.client.HTTPConnection("127.0.0.1", web_port)
+        seq = 0
+        while True:
+            conn.request("GET", f"/api/v1/camera/frame?after={seq}")
+            response = conn.getresponse()
+            response.read()
+            if response.status == 200:
+                seq = json.loads(response.headers["X-Wocfd-Frame"])["seq"]
+            else:
+                time.sleep(1.0)
+
+    threads = [threading.Thread(target=stream, daemon=True) for _ in range(streams)]
+    threads += [threading.Thread(target=frames, daemon=True) for _ in range(frame_loops)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+
+
+def descendants(pid: int) -> list[int]:
+    """``pid`` and every process below it (the browser: chromedriver and Chromium's processes)."""
+    import os
+    parents = {}
+    for name in os.listdir("/proc"):
+        if name.isdigit():
+            try:
+                with open(f"/proc/{name}/stat") as fh:
+                    parents[int(name)] = int(fh.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                pass
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        todo += [c for c, parent in parents.items() if parent == p]
+    return out
+
+
+def schedstat(pid: int | None, tid: int | None = None) -> tuple[float, float, int]:
+    """(seconds on a CPU, seconds waiting for one, time slices) of a thread (``tid``) or of
+    every thread of ``pid`` (Linux ``schedstat``); zeros when it is gone."""
+    import os
+    tids = [tid] if tid is not None else []
+    if tid is None:
+        try:
+            tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+        except (OSError, TypeError):
+            return 0.0, 0.0, 0
+    run = wait = slices = 0
+    for t in tids:
+        try:
+            with open(f"/proc/{pid}/task/{t}/schedstat") as fh:
+                a, b, c = fh.read().split()
+        except (OSError, ValueError):
+            continue
+        run, wait, slices = run + int(a), wait + int(b), slices + int(c)
+    return run / 1e9, wait / 1e9, slices
 
 
 def camera_fps(driver) -> str:
@@ -129,6 +218,11 @@ def main() -> int:
                         help="a headless Chromium watches the status page and the live camera")
     parser.add_argument("--browser-nice", type=int, default=0, metavar="N",
                         help="run that browser at nice N (a stand-in for a browser elsewhere)")
+    parser.add_argument("--watcher", action="store_true",
+                        help="the status and camera pages' requests from a process, no browser")
+    parser.add_argument("--browser-same-session", action="store_true",
+                        help="start that browser in this script's session (the pollers' "
+                             "scheduling group) instead of a session of its own")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="wocfd-bench-") as tmp:
         serve = ["--sim", "--state-dir", str(Path(tmp) / "state")]
@@ -137,7 +231,14 @@ def main() -> int:
         daemon = DaemonProcess(Path(tmp), *serve).start()
         try:
             daemon.wait_status(lambda r: r == "OK,STATUS,IDLE", timeout=60)
-            browser = open_browser(daemon.web_port, args.browser_nice) if args.browser else None
+            browser = (open_browser(daemon.web_port, args.browser_nice,
+                                    not args.browser_same_session) if args.browser else None)
+            watching = None
+            if args.watcher:
+                import multiprocessing
+                watching = multiprocessing.get_context("spawn").Process(
+                    target=watcher, args=(daemon.web_port,), daemon=True)
+                watching.start()
             stop = threading.Event()
             busy: list[float] = []
             other: list[float] = []
@@ -152,15 +253,31 @@ def main() -> int:
             for t in pollers:
                 t.start()
             pids = {"daemon": daemon.proc.pid, "worker": daemon.worker_pid}
+            import os
+            bpids = descendants(browser[0].service.process.pid) if browser else []
             cpu0 = {name: cpu_s(pid) for name, pid in pids.items()}
+            b0 = sum(cpu_s(p) for p in bpids)
+            w0 = cpu_s(watching.pid) if watching is not None else 0.0
+            loop0 = schedstat(daemon.proc.pid, daemon.proc.pid)
+            me0 = schedstat(os.getpid())
             time.sleep(args.seconds)
             cpu = {name: cpu_s(pid) - cpu0[name] for name, pid in pids.items()}
+            if browser:
+                cpu["browser"] = sum(cpu_s(p) for p in bpids) - b0
+            if watching is not None:
+                cpu["watcher"] = cpu_s(watching.pid) - w0
+            loop1 = schedstat(daemon.proc.pid, daemon.proc.pid)
+            me1 = schedstat(os.getpid())
+            loop = [b - a for a, b in zip(loop0, loop1)]
+            me = [b - a for a, b in zip(me0, me1)]
             fps = camera_fps(browser[0]) if browser else ""
             stop.set()
             for t in pollers:
                 t.join(30)
             if not args.idle:
                 cal.join(600)
+            if watching is not None:
+                watching.kill()
             if browser:
                 browser[0].quit()
                 import shutil
@@ -176,6 +293,10 @@ def main() -> int:
         print(summary("STATUS otherwise", other))
         print("CPU over the run: " + ", ".join(f"{name} {seconds:.1f} s" for name, seconds
                                                in cpu.items()))
+        print(f"daemon event-loop thread: on CPU {loop[0]:.2f} s, waiting for a CPU "
+              f"{loop[1]:.2f} s over {loop[2]} slices ({1000 * loop[1] / max(1, loop[2]):.2f} "
+              f"ms each); this client: on CPU {me[0]:.2f} s, waiting {me[1]:.2f} s "
+              f"({1000 * me[1] / max(1, me[2]):.2f} ms per slice)")
         if args.browser:
             print(f"browser (nice {args.browser_nice}): status page and live camera open; camera "
                   f"page at the end: {fps} fps")

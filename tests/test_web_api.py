@@ -37,7 +37,7 @@ def cell(tmp_path_factory):
 @pytest.fixture(scope="module")
 def calibrated(cell):
     daemon, web = cell
-    web.wait_status(lambda s: s["state"] == "IDLE")
+    web.wait_status(lambda s: s["state"] in ("IDLE", "ERROR"))  # ERROR: the aborted run
     assert web.get("/api/v1/work-objects")["work_objects"][0]["current"] is None
     status, _, body = web.request("POST", "/api/v1/work-objects/1/calibrate", {"full": False},
                                   BEARER)
@@ -51,10 +51,35 @@ def calibrated(cell):
     return daemon, web, run_id, verify["run_id"]
 
 
+def test_verify_with_nothing_to_verify_is_the_command_ports_refusal(cell):
+    """Runs before anything calibrates this module's cell (``calibrated`` comes later)."""
+    _, web = cell
+    web.wait_status(lambda s: s["state"] == "IDLE")
+    assert web.get("/api/v1/work-objects/1")["current"] is None
+    refused = web.get_error("POST", "/api/v1/work-objects/1/verify", 409, headers=BEARER)
+    assert refused["code"] == "06" and "no result" in refused["text"]
+
+
+def test_an_abort_from_the_web_ends_the_run_as_aborted(cell):
+    daemon, web = cell
+    web.wait_status(lambda s: s["state"] in ("IDLE", "DONE", "ERROR"))
+    run_id = web.json("POST", "/api/v1/work-objects/1/calibrate", {"full": True}, BEARER,
+                      expect=202)["run_id"]
+    web.wait_status(lambda s: s["state"] == "BUSY" and s["percent"] > 0)
+    assert web.json("POST", "/api/v1/abort", {}, BEARER) == {"aborted": True}
+    done = web.wait_status(lambda s: s["state"] == "ERROR")
+    assert done["code"] == "12" and done["machine_state"] == "ABORTED"
+    [newest] = web.get("/api/v1/runs?limit=1")["runs"]
+    assert newest["run_id"] == run_id and newest["outcome"] == "ABORTED"
+    assert "ABORT from the web (127.0.0.1, token)" in newest["message"]
+    assert web.get("/api/v1/work-objects/1")["current"] is None  # nothing stored
+    assert web.request("GET", "/api/v1/runs?limit=x")[0] == 400
+
+
 def test_status_is_the_command_ports_status(cell):
     daemon, web = cell
-    doc = web.wait_status(lambda s: s["state"] == "IDLE")
-    assert doc["status_line"] == daemon.ask("STATUS") == "OK,STATUS,IDLE"
+    doc = web.wait_status(lambda s: s["state"] in ("IDLE", "ERROR"))
+    assert doc["status_line"] == daemon.ask("STATUS")
     assert doc["devices"]["robot"]["ready"] and doc["actions"] is True
     diagram = web.get("/api/v1/machine")
     ids = {n["id"] for n in diagram["nodes"]}
@@ -196,6 +221,37 @@ def test_no_cors_and_a_content_security_policy(cell):
     assert status == 405 and "Access-Control-Allow-Origin" not in headers
 
 
+@pytest.mark.parametrize("path", ["/status", "/api/v1/status", "/api/v1/runs", "/metrics",
+                                  "/api/v1/camera/frame"])
+def test_a_request_for_another_host_name_is_refused(cell, path):
+    """DNS rebinding: a page on another site whose name resolves to 127.0.0.1 reaches this
+    port with its own name in Host; it gets nothing, not even the status."""
+    _, web = cell
+    for host in ("rebind.attacker.example", f"rebind.attacker.example:{web.port}",
+                 "localhost.attacker.example", "127.0.0.1.nip.io"):
+        status, headers, body = web.request("GET", path, headers={"Host": host})
+        assert status == 403 and b"web.hosts" in body, (host, body[:200])
+        assert "script-src 'self'" in headers["Content-Security-Policy"]
+
+
+def test_an_action_for_another_host_name_is_refused_and_not_run(cell):
+    daemon, web = cell
+    web.wait_status(lambda s: s["state"] != "BUSY")
+    status, _, body = web.request("POST", "/api/v1/work-objects/1/calibrate", {},
+                                  {**BEARER, "Host": "rebind.attacker.example"})
+    assert status == 403 and b"web.hosts" in body
+    assert daemon.ask("STATUS") != "OK,STATUS,BUSY,CAL,1"
+    assert "Host 'rebind.attacker.example' is not this page's name" in daemon.log
+
+
+def test_localhost_and_the_loopback_addresses_are_this_pages_names(cell):
+    _, web = cell
+    for host in (f"127.0.0.1:{web.port}", f"localhost:{web.port}", "LOCALHOST.", "[::1]",
+                 f"[::1]:{web.port}"):
+        assert web.request("GET", "/api/v1/status", headers={"Host": host})[0] == 200, host
+    assert web.request("GET", "/api/v1/status", headers={"Host": ""})[0] in (400, 403)
+
+
 def test_every_page_is_served(cell):
     _, web = cell
     for path in ("/", "/camera", "/status", "/work-objects", "/work-objects/1", "/runs",
@@ -250,7 +306,7 @@ def test_a_read_only_page_behind_the_allowlist(tmp_path):
                                            "x_axis": {"name": "x", "xyz": [180, 0, 0]},
                                            "xy_plane": {"name": "y", "xyz": [0, 120, 0]}}}],
               "state_dir": str(tmp_path / "state"),
-              "server": {"allow": ["127.0.0.2/32"]}}
+              "server": {"allow": ["127.0.0.2/32"]}, "web": {"hosts": ["cell-7.plant.example"]}}
     path = tmp_path / "wocfd.yaml"
     path.write_text(yaml.safe_dump(config))
     daemon = DaemonProcess(tmp_path, "--config", str(path)).start()
@@ -262,6 +318,10 @@ def test_a_read_only_page_behind_the_allowlist(tmp_path):
         status, _, body = allowed.request("POST", "/api/v1/abort", {}, BEARER)
         assert status == 403 and b"read-only" in body
         assert allowed.request("POST", "/api/v1/session", {"token": TOKEN})[0] == 403
+        named = {"Host": f"Cell-7.plant.example:{daemon.web_port}"}  # web.hosts
+        assert allowed.request("GET", "/api/v1/status", headers=named)[0] == 200
+        assert allowed.request("GET", "/api/v1/status",
+                               headers={"Host": "cell-8.plant.example"})[0] == 403
         assert "refused 127.0.0.1: not in the allowed networks" in daemon.log
     finally:
         assert daemon.stop() == 0
@@ -280,6 +340,11 @@ def test_actions_on_a_public_address_need_a_token():
     assert parse_config({**base, "web": {"bind": "0.0.0.0", "token": TOKEN}}, "c").web.token
     with pytest.raises(ConfigError, match="web.token"):
         parse_config({**base, "web": {"token": "short"}}, "cell.yaml")
+    assert parse_config({**base, "web": {"hosts": ["cell-7.plant.example"]}},
+                        "c").web.hosts == ("cell-7.plant.example",)
+    for bad in (["http://cell-7"], ["cell-7:8020"], "cell-7", [""]):
+        with pytest.raises(ConfigError, match="web.hosts"):
+            parse_config({**base, "web": {"hosts": bad}}, "cell.yaml")
 
 
 def test_the_diagram_lays_out_a_table_with_a_loop():

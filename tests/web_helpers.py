@@ -26,7 +26,8 @@ class Http:
                 hdrs.setdefault("Content-Type", "application/json")
             if self.cookies:
                 hdrs.setdefault("Cookie", "; ".join(f"{k}={v}" for k, v in self.cookies.items()))
-            conn.putrequest(method, path, skip_accept_encoding=True)
+            conn.putrequest(method, path, skip_accept_encoding=True,
+                            skip_host=any(k.lower() == "host" for k in hdrs))
             for key, value in hdrs.items():
                 conn.putheader(key, value)
             if body is not None:
@@ -45,6 +46,11 @@ class Http:
         status, _, data = self.request(method, path, body, headers)
         assert status == expect, (status, data[:300])
         return json.loads(data)
+
+    def get_error(self, method: str, path: str, expect: int, body=None, headers=None) -> dict:
+        """The ``error`` object of a refusal with HTTP status ``expect``."""
+        return self.json(method, path, {} if body is None else body, headers,
+                         expect=expect)["error"]
 
     def get(self, path: str, expect: int = 200):
         return self.json("GET", path, expect=expect)

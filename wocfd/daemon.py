@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import gc
 import logging
 import os
 import signal
@@ -124,9 +125,14 @@ class WorkerProcess:
         self._loop = asyncio.get_running_loop()
         ours, theirs = socket.socketpair()
         try:
+            # Its own session, so its own scheduling group (Linux autogroup): in one group the
+            # worker's busy core set the group's weight on every CPU, and the event loop, a
+            # few per cent of a core, got almost no share against another program's (a
+            # browser's) group, so STATUS waited for a CPU (docs/benchmarks.md, "Web page").
+            # It ignores SIGINT/SIGTERM anyway; it exits when the daemon's connection closes.
             self.proc = subprocess.Popen(
                 module_command("wocfd.worker", str(theirs.fileno())),
-                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
+                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, start_new_session=True)
         finally:
             theirs.close()
         self.conn = Connection(ours.detach())
@@ -651,6 +657,11 @@ class Daemon:
                               self.config.web.bind, self.config.web.port, err)
                     self.web = None
             self.faces = await start_faces(self)
+            # What start-up loaded (modules, config, the web app) lives as long as the daemon:
+            # out of the collector's sight, a full collection no longer walks it (measured:
+            # 85-100 ms with the event loop stopped, now and then; docs/benchmarks.md)
+            gc.collect()
+            gc.freeze()
             interval = watchdog_interval_s()
             if interval:
                 tasks.append(asyncio.create_task(self._watchdog(interval), name="watchdog"))
