@@ -9,6 +9,7 @@ import pytest
 
 from test_server import ScriptedBackend, Stored, _exchange, _serve, ask, run
 from wocfd import geometry
+from wocfd.errors import ErrorCode
 from wocfd.server import LineSplitter
 
 
@@ -29,6 +30,17 @@ def test_a_non_ascii_error_text_still_gets_an_ascii_reply():
     refused, ping = run(scenario())
     assert refused.startswith(b"ER,CAL,08,camera http://kamera-?.local/"), refused
     assert ping.startswith(b"OK,PING")
+
+
+def test_a_long_error_text_is_cut_at_a_word_and_leaves_no_parenthesis_open():
+    from wocfd.server import cut_text, er
+    reply = er("VERIFY", ErrorCode.CALIBRATION_FAILED,
+               "CAMERA_CHECK: camera moved since its calibration, run CAL,n,FULL (cached camera "
+               "model: the centred cusp moved 0.93 px)")
+    assert reply == "ER,VERIFY,07,CAMERA_CHECK: camera moved since its calibration; run CAL;n;FULL"
+    assert cut_text("word " * 30).endswith("word") and len(cut_text("word " * 30)) <= 79
+    assert cut_text("x" * 100) == "x" * 79          # no word to end at: the plain cut
+    assert cut_text("short (open") == "short (open"   # what fits is never changed
 
 
 @pytest.mark.parametrize("line", [b"RESULT,1", b"POSE,1"])

@@ -190,7 +190,21 @@ def ok(verb: str, *fields: object) -> str:
 
 def er(verb: str, code: ErrorCode, text: str = "") -> str:
     reply = ",".join(["ER", verb, code] + ([text.replace(",", ";")] if text else []))
-    return reply[:_REPLY_LIMIT]
+    return cut_text(reply)
+
+
+def cut_text(text: str, limit: int = _REPLY_LIMIT) -> str:
+    """``text`` in ``limit`` characters: a longer one ends at a word, before a parenthesis it
+    cannot close (the log has the whole message)."""
+    if len(text) <= limit:
+        return text
+    cut = text[:limit + 1]                 # the character after the limit says if a word ends
+    space = cut.rfind(" ")
+    cut = cut[:space] if space > limit // 2 else cut[:limit]
+    opened = cut.rfind("(")
+    if opened > cut.rfind(")") and opened > limit // 2:
+        cut = cut[:opened]
+    return cut.rstrip(" ;:-(")
 
 
 def pose_tuple(base_T_wobj: np.ndarray | None, status: int = 0) -> str:
@@ -228,7 +242,7 @@ def safe_reply(reply: str, pose: bool = False) -> str:
     if pose or text.startswith("("):
         return pose_tuple(None, int(ErrorCode.STORE_UNREADABLE))
     if text.startswith("ER,"):
-        return text[:_REPLY_LIMIT]
+        return cut_text(text)
     verb = echo_verb(text.split(",")[1] if text.count(",") else "?")
     log.error("reply to %s does not fit in %d characters: %s...", verb, _REPLY_LIMIT,
               text[:100])
