@@ -255,6 +255,23 @@ def adversarial_report(runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def run_jobs(fn, jobs: list[tuple], workers: int, progress) -> tuple[list, float]:
+    """``fn(*job)`` for every job, in ``workers`` processes, or here one after another with
+    ``progress(job, result)`` on stderr after each; the results in the jobs' order and the wall
+    time (s)."""
+    t0 = time.perf_counter()
+    if workers > 1:
+        with ProcessPoolExecutor(workers) as pool:
+            results = list(pool.map(fn, *zip(*jobs)))
+    else:
+        results = []
+        for n, job in enumerate(jobs, 1):
+            results.append(fn(*job))
+            print(f"wocfd bench: {n}/{len(jobs)} {progress(job, results[-1])}",
+                  file=sys.stderr, flush=True)
+    return results, time.perf_counter() - t0
+
+
 def run_adversarial(args: argparse.Namespace) -> int:
     from ..sim.adversarial import KINDS
     kinds = list(KINDS) if args.adversarial == "all" else \
@@ -265,17 +282,8 @@ def run_adversarial(args: argparse.Namespace) -> int:
               "or all", file=sys.stderr)
         return 2
     jobs = [(k, args.seed + i) for k in kinds for i in range(args.scenes)]
-    t0 = time.perf_counter()
-    if args.jobs > 1:
-        with ProcessPoolExecutor(args.jobs) as pool:
-            runs = list(pool.map(run_case, *zip(*jobs)))
-    else:
-        runs = []
-        for n, (kind, seed) in enumerate(jobs, 1):
-            runs.append(run_case(kind, seed))
-            print(f"wocfd bench: {n}/{len(jobs)} {kind} {seed}: {runs[-1]['outcome']}",
-                  file=sys.stderr, flush=True)
-    wall = time.perf_counter() - t0
+    runs, wall = run_jobs(run_case, jobs, args.jobs,
+                          lambda job, r: f"{job[0]} {job[1]}: {r['outcome']}")
     print(f"wocfd bench --adversarial {','.join(kinds)} --scenes {args.scenes} --seed "
           f"{args.seed} ({wall:.0f} s wall)\n")
     print(adversarial_report(runs))
@@ -357,17 +365,9 @@ def coverage_report(runs: list[dict]) -> str:
 
 def run_coverage(args: argparse.Namespace) -> int:
     seeds = [args.seed + i for i in range(args.scenes)]
-    t0 = time.perf_counter()
-    if args.jobs > 1:
-        with ProcessPoolExecutor(args.jobs) as pool:
-            runs = list(pool.map(run_coverage_case, seeds))
-    else:
-        runs = []
-        for k, seed in enumerate(seeds, 1):
-            runs.append(run_coverage_case(seed))
-            print(f"wocfd bench: {k}/{len(seeds)} coverage scene {seed}: "
-                  f"{'ok' if runs[-1]['ok'] else 'no frame'}", file=sys.stderr, flush=True)
-    wall = time.perf_counter() - t0
+    runs, wall = run_jobs(run_coverage_case, [(seed,) for seed in seeds], args.jobs,
+                          lambda job, r: f"coverage scene {job[0]}: "
+                                         f"{'ok' if r['ok'] else 'no frame'}")
     print(f"wocfd bench --coverage --scenes {args.scenes} --seed {args.seed} ({wall:.0f} s "
           "wall)\n")
     print(coverage_report(runs))
@@ -391,17 +391,9 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 2
     jobs = [(args.seed + i, m) for i in range(args.scenes) for m in methods]
-    t0 = time.perf_counter()
-    if args.jobs > 1:
-        with ProcessPoolExecutor(args.jobs) as pool:
-            runs = list(pool.map(run_one, *zip(*jobs)))
-    else:
-        runs = []
-        for k, (seed, m) in enumerate(jobs, 1):
-            runs.append(run_one(seed, m))
-            print(f"wocfd bench: {k}/{len(jobs)} scene {seed} {m}: "
-                  f"{'ok' if runs[-1]['ok'] else 'failed'}", file=sys.stderr, flush=True)
-    wall = time.perf_counter() - t0
+    runs, wall = run_jobs(run_one, jobs, args.jobs,
+                          lambda job, r: f"scene {job[0]} {job[1]}: "
+                                         f"{'ok' if r['ok'] else 'failed'}")
     print(f"wocfd bench --scenes {args.scenes} --seed {args.seed} --methods {','.join(methods)}"
           f" ({wall:.0f} s wall)\n")
     print(report(runs, methods))
@@ -416,22 +408,11 @@ def run_realistic(args: argparse.Namespace) -> int:
     from ..sim import realistic_bench
     seeds = [args.seed + i for i in range(args.scenes)]
     accept = tuple(args.accept) if args.accept else None
-    t0 = time.perf_counter()
-    if args.jobs > 1:
-        with ProcessPoolExecutor(args.jobs) as pool:
-            runs = [r for rows in pool.map(realistic_bench.run_scene, seeds,
-                                           ["improved"] * len(seeds), [accept] * len(seeds),
-                                           [args.arm_accuracy] * len(seeds))
-                    for r in rows]
-    else:
-        runs = []
-        for k, seed in enumerate(seeds, 1):
-            rows = realistic_bench.run_scene(seed, "improved", accept, args.arm_accuracy)
-            runs += rows
-            print(f"wocfd bench: {k}/{len(seeds)} realistic scene {seed}: "
-                  + ", ".join(f"{r['run']} {r['outcome']}" for r in rows),
-                  file=sys.stderr, flush=True)
-    wall = time.perf_counter() - t0
+    jobs = [(seed, "improved", accept, args.arm_accuracy) for seed in seeds]
+    per_scene, wall = run_jobs(realistic_bench.run_scene, jobs, args.jobs,
+                               lambda job, rows: f"realistic scene {job[0]}: " +
+                               ", ".join(f"{r['run']} {r['outcome']}" for r in rows))
+    runs = [r for rows in per_scene for r in rows]
     gates = f" --accept {accept[0]:g} {accept[1]:g}" if accept else ""
     if args.arm_accuracy:
         gates += f" --arm-accuracy {args.arm_accuracy:g}"
