@@ -52,32 +52,46 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def run_one(seed: int, method: str) -> dict:
-    """One calibration of random scene ``seed``; a dict of numbers (``ok`` False on failure)."""
-    from .. import geometry
-    from ..calibration.engine import calibrate
+def calibrate_in_world(name: str, scene, params=None, cached=None):
+    """One calibration of ``scene`` in a fresh simulated world ``name`` (dropped afterwards):
+    ``(world, result, error)``. A refusal by the acceptance gates keeps its result; any other
+    refusal has none."""
+    from ..calibration.engine import GateRefusal, calibrate
     from ..calibration.model import CalibrationParams
     from ..errors import CalibrationError
-    from ..sim import random_scenes
     from ..sim.plugins import SimCamera, SimRobot
     from ..sim.world import create_world, drop_world
 
-    scene = random_scenes.random_scene(seed)
-    name = f"bench-{seed}-{method}"
     drop_world(name)
     world = create_world(name, scene)
     robot, camera = SimRobot(world=name), SimCamera(world=name)
     robot.connect()
     camera.open()
-    out = {"seed": seed, "method": method}
     try:
-        result = calibrate(robot, camera, scene.work_object_spec(),
-                           CalibrationParams(method=method))
+        return world, calibrate(robot, camera, scene.work_object_spec(),
+                                params or CalibrationParams(),
+                                camera_calibration=cached), None
+    except GateRefusal as err:
+        return world, err.result, err
     except CalibrationError as err:
-        out.update(ok=False, reason=str(err))
-        return out
+        return world, None, err
     finally:
         drop_world(name)
+
+
+def run_one(seed: int, method: str) -> dict:
+    """One calibration of random scene ``seed``; a dict of numbers (``ok`` False on failure)."""
+    from .. import geometry
+    from ..calibration.model import CalibrationParams
+    from ..sim import random_scenes
+
+    scene = random_scenes.random_scene(seed)
+    out = {"seed": seed, "method": method}
+    world, result, err = calibrate_in_world(f"bench-{seed}-{method}", scene,
+                                            CalibrationParams(method=method))
+    if err is not None:
+        out.update(ok=False, reason=str(err))
+        return out
     pos, ang = geometry.frame_error(result.base_T_wobj, scene.work_object.base_T_wobj)
     tool = world.score(result.base_T_wobj,
                        result.camera_calibration.view1_base_R_flange)["tool_point_error"]
@@ -161,36 +175,16 @@ WRONG_FLOOR_MM = 0.5
 def run_case(kind: str, seed: int) -> dict:
     """One adversarial case (``wocfd.sim.adversarial``): its outcome, true errors and bound."""
     from .. import geometry
-    from ..calibration.engine import GateRefusal, calibrate
-    from ..errors import CalibrationError
     from ..sim.adversarial import adversarial_case
-    from ..sim.plugins import SimCamera, SimRobot
-    from ..sim.world import create_world, drop_world
 
     case = adversarial_case(kind, seed)
     out = {"kind": kind, "seed": seed, "note": case.note}
-
-    def once(scene, name, cached=None):
-        drop_world(name)
-        create_world(name, scene)
-        robot, camera = SimRobot(world=name), SimCamera(world=name)
-        robot.connect()
-        camera.open()
-        try:
-            return calibrate(robot, camera, scene.work_object_spec(),
-                             camera_calibration=cached), None
-        except GateRefusal as err:
-            return err.result, err
-        except CalibrationError as err:
-            return None, err
-        finally:
-            drop_world(name)
-
-    result, err = once(case.scene, f"adv-{kind}-{seed}")
+    _, result, err = calibrate_in_world(f"adv-{kind}-{seed}", case.scene)
     scene = case.scene
     if case.bumped is not None and err is None:
         first = result
-        result, err = once(case.bumped, f"adv-{kind}-{seed}-b", first.camera_calibration)
+        _, result, err = calibrate_in_world(f"adv-{kind}-{seed}-b", case.bumped,
+                                            cached=first.camera_calibration)
         scene = case.bumped
         out["camera_moved_detected"] = bool(result is not None and result.camera_steps_run)
     if result is not None:
@@ -296,31 +290,18 @@ def run_adversarial(args: argparse.Namespace) -> int:
 def run_coverage_case(seed: int) -> dict:
     """One run of ``coverage_case(seed)`` with the gates off: true errors and the 95 % bound."""
     from .. import geometry
-    from ..calibration.engine import calibrate
     from ..calibration.model import AcceptanceGates, CalibrationParams
-    from ..errors import CalibrationError
     from ..sim.adversarial import coverage_case
-    from ..sim.plugins import SimCamera, SimRobot
-    from ..sim.world import create_world, drop_world
 
     scene, rep = coverage_case(seed)
     out = {"seed": seed, "repeatability_mm": rep, "grey_noise": scene.camera.grey_noise}
-    name = f"coverage-{seed}"
-    drop_world(name)
-    create_world(name, scene)
-    robot, camera = SimRobot(world=name), SimCamera(world=name)
-    robot.connect()
-    camera.open()
     off = AcceptanceGates(max_uncertainty_mm=math.inf, max_uncertainty_rad=math.inf,
                           max_residual_mm=math.inf)
-    try:
-        result = calibrate(robot, camera, scene.work_object_spec(),
-                           CalibrationParams(robot_repeatability_mm=rep, accept=off))
-    except CalibrationError as err:
+    _, result, err = calibrate_in_world(
+        f"coverage-{seed}", scene, CalibrationParams(robot_repeatability_mm=rep, accept=off))
+    if err is not None:
         out.update(ok=False, reason=str(err))
         return out
-    finally:
-        drop_world(name)
     pos, ang = geometry.frame_error(result.base_T_wobj, scene.work_object.base_T_wobj)
     out.update(ok=True, position_mm=pos, orientation_deg=math.degrees(ang),
                bound_mm=result.uncertainty_mm, bound_deg=math.degrees(result.uncertainty_rad),
