@@ -13,6 +13,12 @@ images) and the live camera; it prints the frames per second the camera page cou
 ``--watcher`` instead makes the same requests as those two pages (two event streams, two
 live-frame loops) from a separate process without drawing anything: the daemon's side of a
 browser watching, without the browser's own CPU on the same cores.
+
+``--cgroups`` (root, Linux) runs the daemon as ``systemd/wocfd.service`` runs it on a cell PC:
+in a CPU cgroup of its own with the weight of ``systemd/wocfd.slice``, while the browser (or the
+watcher) stays in the root group as a user's program does. The polling clients stand for the
+robot controller, which has its own computer: they get a group of the same weight, so what is
+measured is the daemon's delay, not the clients' own wait for a CPU behind the browser.
 """
 
 from __future__ import annotations
@@ -69,7 +75,80 @@ def summary(name: str, values: list[float]) -> str:
             f"max={max(values):.2f} ms")
 
 
-def open_browser(web_port: int, nice: int = 0, own_session: bool = True):
+#: systemd/wocfd.slice's CPUWeight (the default weight, of user.slice too, is 100)
+SLICE_CPU_WEIGHT = 1000
+
+
+class CpuGroups:
+    """CPU cgroups ``wocfd-bench-daemon`` and ``wocfd-bench-clients`` with systemd's weight
+    ``SLICE_CPU_WEIGHT``, under the cgroup v2 root or the v1 ``cpu`` hierarchy (where systemd
+    writes ``cpu.shares`` = weight x 1024 / 100). Removed again by :meth:`close`."""
+
+    def __init__(self, weight: int = SLICE_CPU_WEIGHT):
+        import os
+        self.root, self.v2 = self.cpu_hierarchy()
+        self.paths = {}
+        if self.v2:
+            with open(os.path.join(self.root, "cgroup.subtree_control"), "w") as fh:
+                fh.write("+cpu")
+        for name in ("daemon", "clients"):
+            path = os.path.join(self.root, f"wocfd-bench-{name}")
+            os.makedirs(path, exist_ok=True)
+            knob, value = (("cpu.weight", weight) if self.v2
+                           else ("cpu.shares", weight * 1024 // 100))
+            with open(os.path.join(path, knob), "w") as fh:
+                fh.write(str(value))
+            self.paths[name] = path
+
+    @staticmethod
+    def cpu_hierarchy() -> tuple[str, bool]:
+        """(mount point, is v2) of the cgroup hierarchy with the cpu controller."""
+        with open("/proc/self/mountinfo") as fh:
+            mounts = [line.split(" - ") for line in fh]
+        for head, tail in mounts:
+            fstype, options = tail.split()[0], tail.split()[2].split(",")
+            point = head.split()[4]
+            if fstype == "cgroup" and "cpu" in options:
+                return point, False
+        for head, tail in mounts:
+            point = head.split()[4]
+            if tail.split()[0] == "cgroup2":
+                try:
+                    with open(f"{point}/cgroup.controllers") as fh:
+                        if "cpu" in fh.read().split():
+                            return point, True
+                except OSError:
+                    pass
+        raise SystemExit("--cgroups: no cgroup hierarchy with the cpu controller is mounted")
+
+    def move(self, pid: int, name: str | None) -> None:
+        """Process ``pid`` (all its threads) into group ``name``, or back to the root (None)."""
+        import os
+        path = self.paths[name] if name else self.root
+        with open(os.path.join(path, "cgroup.procs"), "w") as fh:
+            fh.write(str(pid))
+
+    def group_of(self, pid: int) -> str:
+        """The cpu cgroup of ``pid`` ("/" is the root)."""
+        with open(f"/proc/{pid}/cgroup") as fh:
+            for line in fh:
+                _, controllers, path = line.rstrip("\n").split(":", 2)
+                if ("cpu" in controllers.split(",")) if not self.v2 else controllers == "":
+                    return path
+        return "?"
+
+    def close(self) -> None:
+        import os
+        self.move(os.getpid(), None)
+        for path in self.paths.values():
+            try:
+                os.rmdir(path)
+            except OSError as err:
+                print(f"--cgroups: {path} not removed: {err}")
+
+
+def open_browser(web_port: int, nice: int = 0, own_session: bool = True,
+                 cgroup_root: str | None = None):
     """Headless Chromium with the status page and the live camera open, each in a window;
     ``nice`` > 0 runs the browser at that lower CPU priority (as if it were on another
     machine: the daemon gets the CPU first). ``own_session``: in a session of its own, so in
@@ -92,10 +171,12 @@ def open_browser(web_port: int, nice: int = 0, own_session: bool = True):
                 f"--user-data-dir={profile}", "--window-size=1280,900"):
         options.add_argument(arg)
     driver_path = shutil.which("chromedriver")
-    if nice > 0 or own_session:
+    if nice > 0 or own_session or cgroup_root:
         wrapper = os.path.join(profile, "chromedriver-wrapped")
         with open(wrapper, "w") as fh:
-            fh.write(f"#!/bin/sh\nexec {'setsid ' if own_session else ''}"
+            fh.write("#!/bin/sh\n" + (f"echo $$ > {cgroup_root}/cgroup.procs\n"
+                                       if cgroup_root else "")
+                     + f"exec {'setsid ' if own_session else ''}"
                      f"nice -n {int(nice)} {driver_path} \"$@\"\n")
         os.chmod(wrapper, 0o755)
         driver_path = wrapper
@@ -223,7 +304,23 @@ def main() -> int:
     parser.add_argument("--browser-same-session", action="store_true",
                         help="start that browser in this script's session (the pollers' "
                              "scheduling group) instead of a session of its own")
+    parser.add_argument("--cgroups", action="store_true",
+                        help="the daemon in a CPU group with systemd/wocfd.slice's weight, the "
+                             "clients in another, the browser outside both (needs root)")
     args = parser.parse_args()
+    import os
+    groups = CpuGroups() if args.cgroups else None
+    if groups:
+        groups.move(os.getpid(), "clients")
+    try:
+        return measure(args, groups)
+    finally:
+        if groups:
+            groups.close()
+
+
+def measure(args, groups: CpuGroups | None) -> int:
+    import os
     with tempfile.TemporaryDirectory(prefix="wocfd-bench-") as tmp:
         serve = ["--sim", "--state-dir", str(Path(tmp) / "state")]
         if args.scene:
@@ -231,14 +328,21 @@ def main() -> int:
         daemon = DaemonProcess(Path(tmp), *serve).start()
         try:
             daemon.wait_status(lambda r: r == "OK,STATUS,IDLE", timeout=60)
+            if groups:
+                for pid in descendants(daemon.proc.pid):  # the worker and anything it started
+                    groups.move(pid, "daemon")
             browser = (open_browser(daemon.web_port, args.browser_nice,
-                                    not args.browser_same_session) if args.browser else None)
+                                    not args.browser_same_session,
+                                    groups.root if groups else None)
+                       if args.browser else None)
             watching = None
             if args.watcher:
                 import multiprocessing
                 watching = multiprocessing.get_context("spawn").Process(
                     target=watcher, args=(daemon.web_port,), daemon=True)
                 watching.start()
+                if groups:
+                    groups.move(watching.pid, None)
             stop = threading.Event()
             busy: list[float] = []
             other: list[float] = []
@@ -253,8 +357,8 @@ def main() -> int:
             for t in pollers:
                 t.start()
             pids = {"daemon": daemon.proc.pid, "worker": daemon.worker_pid}
-            import os
             bpids = descendants(browser[0].service.process.pid) if browser else []
+            browser_groups = sorted({groups.group_of(p) for p in bpids}) if groups else []
             cpu0 = {name: cpu_s(pid) for name, pid in pids.items()}
             b0 = sum(cpu_s(p) for p in bpids)
             w0 = cpu_s(watching.pid) if watching is not None else 0.0
@@ -300,6 +404,9 @@ def main() -> int:
         if args.browser:
             print(f"browser (nice {args.browser_nice}): status page and live camera open; camera "
                   f"page at the end: {fps} fps")
+        if groups:
+            print(f"CPU groups ({'v2' if groups.v2 else 'v1'}): daemon and clients at weight "
+                  f"{SLICE_CPU_WEIGHT}; the browser's processes were in {browser_groups}")
         print(f"errors: {len(errors)}" + (f" (first: {errors[0]})" if errors else ""))
         print(f"daemon exit code: {code}")
         return 0 if not errors and code == 0 and len(ok) == len(outcomes) else 1

@@ -14,6 +14,7 @@ from cli_helpers import installed_wocfd
 SYSTEMD = Path(__file__).resolve().parents[1] / "systemd"
 UNIT = SYSTEMD / "wocfd.service"
 SYSUSERS = SYSTEMD / "wocfd.sysusers"
+SLICE = SYSTEMD / "wocfd.slice"
 
 
 def unit_sections():
@@ -59,11 +60,23 @@ def test_the_stop_timeout_leaves_room_for_the_abort():
     assert float(service["TimeoutStopSec"].rstrip("s")) > STOP_TIMEOUT_S + WORKER_EXIT_S
 
 
+def test_the_daemon_runs_in_a_top_level_slice_that_outweighs_a_users_programs():
+    assert unit_sections()["Service"]["Slice"] == SLICE.name
+    parser = configparser.ConfigParser(interpolation=None)
+    parser.optionxform = str
+    parser.read_string(SLICE.read_text())
+    assert "-" not in SLICE.stem  # no dash: a child of the root slice, beside user.slice
+    # user.slice and system.slice have systemd's default weight, 100
+    assert int(parser["Slice"]["CPUWeight"]) >= 1000
+
+
 def installed_unit(tmp_path):
-    """The unit with ExecStart pointing at this checkout's wocfd (verify wants an executable)."""
+    """The unit with ExecStart pointing at this checkout's wocfd (verify wants an executable),
+    and its slice beside it."""
     wocfd = installed_wocfd()
     path = tmp_path / "wocfd.service"
     path.write_text(UNIT.read_text().replace("/usr/bin/wocfd", wocfd))
+    (tmp_path / SLICE.name).write_text(SLICE.read_text())
     return path
 
 
@@ -73,7 +86,8 @@ needs_analyze = pytest.mark.skipif(shutil.which("systemd-analyze") is None,
 
 @needs_analyze
 def test_systemd_analyze_verify_passes_without_a_warning(tmp_path):
-    result = subprocess.run(["systemd-analyze", "verify", str(installed_unit(tmp_path))],
+    unit = installed_unit(tmp_path)
+    result = subprocess.run(["systemd-analyze", "verify", str(unit), str(tmp_path / SLICE.name)],
                             capture_output=True, text=True, timeout=60, cwd=tmp_path)
     # verify exits 0 even for unknown keys and bad values: its warnings are the failures
     assert result.returncode == 0 and result.stderr.strip() == "", result.stderr
