@@ -298,6 +298,54 @@ def test_the_status_stream_sends_server_sent_events(cell):
         conn.close()
 
 
+def test_event_streams_and_waiting_live_view_requests_are_bounded(cell):
+    """A runaway page (or a script) holding streams and long polls open gets 503 beyond the
+    caps, and the daemon keeps answering; closing them frees the places again."""
+    import http.client
+    import time
+
+    from wocfd.web.app import MAX_EVENT_STREAMS, MAX_FRAME_WAITERS
+    _, web = cell
+
+    def hold(path: str, count: int) -> list:
+        held = []
+        for _ in range(count):
+            conn = http.client.HTTPConnection("127.0.0.1", web.port, timeout=10)
+            conn.request("GET", path)
+            held.append(conn)
+        return held
+
+    def answer_once_full(path: str) -> dict:
+        deadline = time.monotonic() + 2.0  # the held requests reach the handler in turn
+        while True:
+            status, _, body = web.request("GET", path)
+            if status != 200 or time.monotonic() > deadline:
+                return {"status": status, **json.loads(body or b"{}").get("error", {})}
+            time.sleep(0.05)
+
+    for path, cap in (("/api/v1/events", MAX_EVENT_STREAMS),
+                      ("/api/v1/camera/frame?after=999999999", MAX_FRAME_WAITERS)):
+        held = hold(path, cap)
+        try:
+            if path.endswith("events"):
+                for conn in held:  # every stream is open once its first event arrived
+                    assert conn.getresponse().status == 200
+                refused = web.request("GET", path)
+                refused = {"status": refused[0], **json.loads(refused[2])["error"]}
+            else:
+                refused = answer_once_full(path)
+            assert refused["status"] == 503, (path, refused)
+            assert str(cap) in refused["text"]
+            assert web.get("/api/v1/status")["state"]  # the rest of the page still answers
+        finally:
+            for conn in held:
+                conn.close()
+    deadline = time.monotonic() + 10.0
+    while web.request("GET", "/api/v1/camera/frame?after=0")[0] == 503:
+        assert time.monotonic() < deadline, "the live view's places were not freed"
+        time.sleep(0.2)
+
+
 def test_a_read_only_page_behind_the_allowlist(tmp_path):
     config = {"robot": {"driver": "sim", "world": "ro"}, "camera": {"driver": "sim", "world": "ro"},
               "work_objects": [{"id": 1, "name": "part",

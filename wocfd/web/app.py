@@ -49,6 +49,8 @@ FRAME_WAIT_S = 3.0
 FRAME_WATCH_S = 1.0
 FRAME_RETRY_S = 0.5
 MAX_EVENT_STREAMS = 32
+#: live-view requests waiting for a frame at once (each page has one; more is a runaway client)
+MAX_FRAME_WAITERS = 32
 MAX_SESSIONS = 64
 SESSION_S = 12 * 3600.0
 _RUN_ID = re.compile(r"[A-Za-z0-9_.-]{1,120}")
@@ -113,6 +115,7 @@ class WebFace:
         self._status_tick: asyncio.Future | None = None
         self._frame_tick: asyncio.Future | None = None
         self._streams: set[asyncio.Task] = set()
+        self._frame_waiters = 0
         self._summaries: dict[str, dict[str, Any]] = {}
         self._refused_hosts: set[str | None] = set()
         self._static = {name: (resources.files(__package__) / "static" / name).read_bytes()
@@ -405,7 +408,13 @@ class WebFace:
         after = request.query.get("after", "0")
         if not after.isdigit() or len(after) > 12:
             raise CommandError(ErrorCode.INVALID_ARGUMENT, "after must be a frame number")
-        frame = await self._next_frame(int(after))
+        if self._frame_waiters >= MAX_FRAME_WAITERS:
+            raise _http(503, f"more than {MAX_FRAME_WAITERS} live-view requests waiting")
+        self._frame_waiters += 1
+        try:
+            frame = await self._next_frame(int(after))
+        finally:
+            self._frame_waiters -= 1
         if frame is None or not frame.get("jpeg"):
             why = (frame or {}).get("error") or self.daemon.camera_error or "no frame"
             raise CommandError(ErrorCode.NOT_READY, f"camera not ready: {why}")
