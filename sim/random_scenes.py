@@ -216,13 +216,16 @@ REALISTIC = {
 }
 
 
-def realistic_scene(seed: int) -> Scene:
+def realistic_scene(seed: int, arm_error_scale: float = 1.0) -> Scene:
     """:func:`random_scene` of ``seed`` (the same cell geometry) with a real cell's
     imperfections at the :data:`REALISTIC` levels: a calibrated industrial arm (DH errors
     0.05 mm / 0.01 deg sigma) that vibrates after each stop, a lens with k1, k2, p1, p2 and a
     fixed focus, a mount that drifts between runs, shop lighting with reflections, a machined
     plate with clutter (one clutter cusp shaped like a designated one) and rounded corners that
-    stand slightly above or below the plate."""
+    stand slightly above or below the plate.
+
+    :param arm_error_scale: multiplies the arm's DH error sigmas (0: a perfect arm; the same
+        seed gives the same error pattern, scaled)"""
     from .scene import (Background, Clutter, FeatureStyle, KinematicError, Lighting, Specular,
                         Vibration)
     base = random_scene(seed)
@@ -239,8 +242,9 @@ def realistic_scene(seed: int) -> Scene:
         drift_xyz_mm=(lv["drift_xyz_mm"],) * 3, drift_rpy_rad=(deg(lv["drift_rpy_deg"]),) * 3)
     robot = dataclasses.replace(
         base.robot,
-        kinematic_error=KinematicError(length_sigma_mm=lv["length_sigma_mm"],
-                                       angle_sigma_rad=deg(lv["angle_sigma_deg"])),
+        kinematic_error=KinematicError(
+            length_sigma_mm=lv["length_sigma_mm"] * arm_error_scale,
+            angle_sigma_rad=deg(lv["angle_sigma_deg"]) * arm_error_scale),
         settle_vibration=Vibration(amplitude_mm=u(lv["vibration_amplitude_mm"]),
                                    frequency_hz=u(lv["vibration_frequency_hz"]),
                                    decay_s=u(lv["vibration_decay_s"])),

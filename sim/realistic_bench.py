@@ -37,11 +37,12 @@ TOOL_TARGET_MM = 0.05
 
 def run_scene(seed: int, method: str = "improved",
               accept: tuple[float, float] | None = None,
-              arm_accuracy_mm: float = 0.0) -> list[dict]:
+              arm_accuracy_mm: float = 0.0, arm_error_scale: float = 1.0) -> list[dict]:
     """Both runs of realistic scene ``seed``: one dict of numbers per run.
 
     :param accept: acceptance gates (max_uncertainty_mm, max_uncertainty_deg); None = defaults
     :param arm_accuracy_mm: ``calibration.arm_accuracy_mm`` (the arm's pose-dependent error)
+    :param arm_error_scale: the simulated arm's kinematic error, times the realistic level
     """
     import dataclasses
 
@@ -55,7 +56,7 @@ def run_scene(seed: int, method: str = "improved",
 
     from wocfd.calibration import run as seams
 
-    scene = realistic_scene(seed)
+    scene = realistic_scene(seed, arm_error_scale)
     params = CalibrationParams(method=method, arm_accuracy_mm=arm_accuracy_mm)
     if accept is not None:
         params = dataclasses.replace(params, accept=dataclasses.replace(

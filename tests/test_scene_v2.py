@@ -109,6 +109,17 @@ def test_the_realistic_example_and_a_realistic_random_scene_round_trip(tmp_path)
     assert a["camera"]["k2"] == b["camera"]["k2"] and a["lighting"] == b["lighting"]
 
 
+def test_the_realistic_arm_error_scales_and_nothing_else_changes():
+    full, half, none = (realistic_scene(7, scale) for scale in (1.0, 0.5, 0.0))
+    k = full.robot.kinematic_error
+    assert half.robot.kinematic_error.length_sigma_mm == pytest.approx(k.length_sigma_mm / 2)
+    assert half.robot.kinematic_error.angle_sigma_rad == pytest.approx(k.angle_sigma_rad / 2)
+    assert none.robot.kinematic_error.length_sigma_mm == 0.0
+    a, b = scene_to_mapping(full), scene_to_mapping(half)
+    a["robot"].pop("kinematic_error"), b["robot"].pop("kinematic_error")
+    assert a == b
+
+
 @pytest.mark.parametrize("block, keys, key, reason", [
     ("robot", {"kinematic_error": {"dh_delta": [[0, 0, 0, 0]] * 5}},
      "robot.kinematic_error.dh_delta", "per joint (6)"),

@@ -49,6 +49,9 @@ def register(subparsers) -> None:
     p.add_argument("--arm-accuracy", type=float, default=0.0, metavar="MM",
                    help="with --world realistic: calibration.arm_accuracy_mm, the arm's "
                         "pose-dependent error the bound assumes (default 0)")
+    p.add_argument("--arm-error-scale", type=float, default=1.0, metavar="S",
+                   help="with --world realistic: the simulated arm's kinematic error, S times "
+                        "the realistic level (0: a perfect arm; default 1)")
     p.set_defaults(func=run)
 
 
@@ -389,7 +392,8 @@ def run_realistic(args: argparse.Namespace) -> int:
     from ..sim import realistic_bench
     seeds = [args.seed + i for i in range(args.scenes)]
     accept = tuple(args.accept) if args.accept else None
-    jobs = [(seed, "improved", accept, args.arm_accuracy) for seed in seeds]
+    jobs = [(seed, "improved", accept, args.arm_accuracy, args.arm_error_scale)
+            for seed in seeds]
     per_scene, wall = run_jobs(realistic_bench.run_scene, jobs, args.jobs,
                                lambda job, rows: f"realistic scene {job[0]}: " +
                                ", ".join(f"{r['run']} {r['outcome']}" for r in rows))
@@ -397,6 +401,8 @@ def run_realistic(args: argparse.Namespace) -> int:
     gates = f" --accept {accept[0]:g} {accept[1]:g}" if accept else ""
     if args.arm_accuracy:
         gates += f" --arm-accuracy {args.arm_accuracy:g}"
+    if args.arm_error_scale != 1.0:
+        gates += f" --arm-error-scale {args.arm_error_scale:g}"
     print(f"wocfd bench --world realistic --scenes {args.scenes} --seed {args.seed}{gates}"
           f" ({wall:.0f} s wall)\n")
     print(realistic_bench.report(runs))
