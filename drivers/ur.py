@@ -5,6 +5,9 @@
 (300 s for a move) and it can block for that long after the controller is lost, so this driver
 never makes a blocking library call on stale state, moves asynchronously and polls with its own
 deadline, and runs every control call on a helper thread it waits for only a bounded time.
+It arms the control script's RTDE watchdog and feeds it from a thread of its own: when this PC
+stops talking (a pulled cable, a killed worker, a wedged call), the controller stops the
+program, and with it the move, after ``1 / watchdog_hz`` seconds.
 
 Two ways to hold the robot (``docs/ur.md`` has the UR-side setup):
 
@@ -18,6 +21,7 @@ Two ways to hold the robot (``docs/ur.md`` has the UR-side setup):
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import threading
@@ -59,6 +63,13 @@ _RUNTIME_ERROR_HINT = ("; with no safety stop this is usually a runtime error on
 
 #: how long a refused command waits for the fault behind it to show in the state stream
 REFUSAL_SETTLE_S = 0.2
+
+#: the RTDE watchdog's frequency in remote_control (Hz): a silent PC stops the program after
+#: 0.5 s; the driver kicks it KICKS_PER_PERIOD times per period. (ur_rtde's interfaces hold
+#: the GIL in their constructors, 0.2 s measured; every thread of the worker waits meanwhile.)
+DEFAULT_WATCHDOG_HZ = 2.0
+MAX_WATCHDOG_HZ = 50.0
+KICKS_PER_PERIOD = 5
 
 #: ur_rtde's accepted moveL ranges (m/s, m/s^2)
 UR_SPEED_MAX_M_S = 3.0
@@ -151,6 +162,16 @@ def _stop_program(dash: Any) -> None:
     dash.stop()
 
 
+def _disconnect_and_release(holder: list) -> None:
+    """Disconnect the ur_rtde interface in ``holder`` and drop the last reference to it here.
+    Its destructor sleeps 0.5 s *holding the GIL* (measured: every thread of the process stops);
+    run at a random later moment, from the garbage collector or a thread's end, it would starve
+    the next connection's watchdog kicker. Here it runs while nothing is armed."""
+    iface = holder.pop()
+    iface.disconnect()
+    del iface
+
+
 # --- bounded calls ---------------------------------------------------------------------------
 
 class _BoundedCaller:
@@ -220,6 +241,11 @@ class UrRobot(Robot):
     :param check_reach: ask the controller (``isPoseWithinSafetyLimits``) before every move and
         raise :class:`~wocfd.errors.UnreachableError` for a target it cannot reach, so that the
         calibration can choose another view instead of the robot halting its program
+    :param watchdog_hz: the control script's RTDE watchdog (``setWatchdog``): the controller
+        stops the program when it hears nothing from this PC for 1 / watchdog_hz s; the driver
+        feeds it 5 times as often. 0 = off. Default: 4 in remote_control; off in
+        external_control, where the UR program goes on after the node and a watchdog left armed
+        could stop it (``docs/ur.md``)
     """
 
     sim_cell_kind = "ur"   # the `wocfd sim-cell` kind that emulates this controller
@@ -233,8 +259,8 @@ class UrRobot(Robot):
                  command_timeout_s: float = 5.0, move_timeout_margin_s: float = 5.0,
                  poll_interval_s: float = 0.004, steady_speed_mm_s: float = 0.5,
                  external_control_wait_s: float = 60.0, check_reach: bool = True,
-                 clock: Clock | None = None, limits: SafetyLimits | None = None,
-                 settle_s: float = 0.0):
+                 watchdog_hz: float | None = None, clock: Clock | None = None,
+                 limits: SafetyLimits | None = None, settle_s: float = 0.0):
         super().__init__(clock=clock, limits=limits, settle_s=settle_s)
         if not host:
             raise ValueError("host must name the UR controller")
@@ -250,6 +276,10 @@ class UrRobot(Robot):
             raise ValueError("move_timeout_margin_s and rtde_frequency_hz must not be negative")
         if not 0 < ur_cap_port < 65536:
             raise ValueError("ur_cap_port must be a TCP port")
+        if watchdog_hz is None:
+            watchdog_hz = DEFAULT_WATCHDOG_HZ if mode == "remote_control" else 0.0
+        if not 0.0 <= watchdog_hz <= MAX_WATCHDOG_HZ:
+            raise ValueError(f"watchdog_hz must be 0 (off) to {MAX_WATCHDOG_HZ:g}")
         self.host = host
         self.mode = mode
         self.handback_program = handback_program
@@ -266,6 +296,12 @@ class UrRobot(Robot):
         self.steady_speed_m_s = steady_speed_mm_s / 1000.0
         self.external_control_wait_s = external_control_wait_s
         self.check_reach = check_reach
+        self.watchdog_hz = float(watchdog_hz)
+        self._kicker_stop = threading.Event()
+        self._kicker: threading.Thread | None = None
+        # one command at a time on the control interface: a watchdog kick writes
+        # input_int_register_0 = 0, which in the middle of a command's handshake would cancel it
+        self._command_lock = threading.Lock()
         self._receive: Any = None
         self._control: Any = None
         self._caller = _BoundedCaller(f"UR {host}")
@@ -293,11 +329,12 @@ class UrRobot(Robot):
                 raise RobotFaultError(f"UR {self.host}: {st.fault.value} ({st.detail})")
             self._prepare_program()
             self._control = self._open_control(rtde_control.RTDEControlInterface, freq)
-            offset = self._caller.call(self.command_timeout_s, self._control.getTCPOffset)
+            offset = self._command(self._control.getTCPOffset)
             if len(offset) != 6:
                 raise DriverOperationError(f"UR {self.host}: the control script does not "
                                            "answer (is another program using its registers?)")
             self._flange_T_tcp = pose_from_ur(offset)
+            self._arm_watchdog()
             st = self._read_state()
             if st.fault is not None:
                 raise RobotFaultError(f"UR {self.host}: {st.fault.value} ({st.detail})")
@@ -306,6 +343,45 @@ class UrRobot(Robot):
             raise
         log.info("UR %s connected (%s), TCP offset %s", self.host, self.mode,
                  np.round(pose_to_ur(self._flange_T_tcp), 6).tolist())
+
+    def _command(self, fn: Callable[..., Any], *args: Any, timeout_s: float | None = None) -> Any:
+        """A control-interface call, bounded in time and never at once with a watchdog kick."""
+        lock = self._command_lock
+
+        @functools.wraps(fn)
+        def locked(*a: Any) -> Any:
+            with lock:
+                return fn(*a)
+        return self._caller.call(timeout_s or self.command_timeout_s, locked, *args)
+
+    def _arm_watchdog(self) -> None:
+        """``setWatchdog`` in the control script, then a thread that kicks it while connected.
+        A kick skipped because a command holds the interface is no loss: the command's own
+        packages update the same register."""
+        if self.watchdog_hz <= 0.0:
+            return
+        control = self._control
+        if not self._command(control.setWatchdog, self.watchdog_hz):
+            self._raise_refusal("setWatchdog")
+            raise DriverOperationError(f"UR {self.host}: the controller refused setWatchdog")
+        stop = self._kicker_stop = threading.Event()
+        lock = self._command_lock
+        period = 1.0 / (self.watchdog_hz * KICKS_PER_PERIOD)
+
+        def kick() -> None:
+            while not stop.wait(period):
+                if not lock.acquire(blocking=False):
+                    continue
+                try:
+                    control.kickWatchdog()
+                except Exception as err:  # noqa: BLE001 (a dead link: the watchdog stops the robot)
+                    log.debug("UR %s: watchdog kick: %s", self.host, err)
+                finally:
+                    lock.release()
+
+        self._kicker = threading.Thread(target=kick, name=f"ur-watchdog-{self.host}", daemon=True)
+        self._kicker.start()
+        log.info("UR %s: RTDE watchdog armed at %g Hz", self.host, self.watchdog_hz)
 
     def _prepare_program(self) -> None:
         """Deal with a program already playing before ur_rtde sees it.
@@ -369,7 +445,8 @@ class UrRobot(Robot):
             elif not control.isProgramRunning():
                 raise RobotFaultError(f"UR {self.host}: the control script did not start")
         except BaseException:
-            _BoundedCaller(f"UR {self.host}").call(2.0, control.disconnect)
+            holder, control = [control], None
+            _BoundedCaller(f"UR {self.host}").call(3.0, _disconnect_and_release, holder)
             raise
         return control
 
@@ -404,7 +481,7 @@ class UrRobot(Robot):
 
     def _release(self) -> None:
         """End the control script; in remote_control, play the hand-back program."""
-        self._caller.call(self.command_timeout_s, self._control.stopScript)
+        self._command(self._control.stopScript)
         if self.mode == "remote_control" and self.handback_program:
             program = self.handback_program
 
@@ -416,17 +493,22 @@ class UrRobot(Robot):
             log.info("UR %s: handed back to %s", self.host, self.handback_program)
 
     def _disconnect_interfaces(self) -> None:
-        control, receive = self._control, self._receive
+        self._kicker_stop.set()
+        if self._kicker is not None:
+            self._kicker.join(1.0)      # it holds the control interface until it ends
+            self._kicker = None
+        holders = [[self._control], [self._receive]]
         self._control = self._receive = None
-        for iface in (control, receive):
-            if iface is None:
+        for holder in holders:
+            if holder[0] is None:
                 continue
             try:
                 # its own thread: a wedged earlier call must not stop the disconnect
-                _BoundedCaller(f"UR {self.host}").call(2.0, iface.disconnect)
+                _BoundedCaller(f"UR {self.host}").call(3.0, _disconnect_and_release, holder)
             except Exception as err:  # noqa: BLE001 (nothing more to do with a dead interface)
                 log.warning("UR %s: disconnect: %s", self.host, err)
         self._caller = _BoundedCaller(f"UR {self.host}")
+        self._command_lock = threading.Lock()   # an abandoned call may still hold the old one
 
     # state
     def _read_state(self) -> RobotState:
@@ -497,14 +579,13 @@ class UrRobot(Robot):
         a = self.acceleration_m_s2
         target = pose_to_ur(base_T_flange @ self._flange_T_tcp)
         control = self._control
-        if self.check_reach and not self._caller.call(
-                self.command_timeout_s, control.isPoseWithinSafetyLimits, target):
+        if self.check_reach and not self._command(control.isPoseWithinSafetyLimits, target):
             self._raise_refusal("isPoseWithinSafetyLimits")     # a fault, if there is one
             raise UnreachableError(f"UR {self.host}: the controller reports the target "
                                    f"{np.round(base_T_flange[:3, 3], 1).tolist()} mm out of "
                                    "reach or outside its safety limits")
         before = control.getAsyncOperationProgressEx().operationId()
-        accepted = self._caller.call(self.command_timeout_s, control.moveL, target, v, a, True)
+        accepted = self._command(control.moveL, target, v, a, True)
         if not accepted:
             self._raise_refusal("moveL")
             raise DriverOperationError(f"UR {self.host}: the controller refused moveL")
@@ -564,7 +645,6 @@ class UrRobot(Robot):
             log.warning("UR %s: cannot send stop: the controller is not answering", self.host)
             return
         try:
-            self._caller.call(self.command_timeout_s, self._control.stopL,
-                              self.deceleration_m_s2, False)
+            self._command(self._control.stopL, self.deceleration_m_s2, False)
         except DriverOperationError as err:
             log.warning("UR %s: stop: %s", self.host, err)

@@ -225,18 +225,52 @@ def test_a_fault_during_a_move(ctl, fault, reported):
 
 
 def test_dropped_connection_during_a_move(ctl):
+    """The driver cannot send a stop over a link that is gone; the control script's RTDE
+    watchdog, which the driver armed and fed, stops the program and the move instead."""
     robot = UrRobot(host=HOST)
     robot.connect()
     start = robot.flange_pose()
+    since = ctl.last_event()
     threading.Timer(0.3, ctl.fault, ("controller_lost", True, "drop")).start()
     t0 = time.monotonic()
     with pytest.raises(ConnectionLostError):
         robot.move_linear(moved(start, dy=100.0), SLOW)
     assert time.monotonic() - t0 < 3.0
     assert robot.state().fault == RobotFault.CONNECTION_LOST
+    wait_for(lambda: not ctl.status()["moving"], timeout_s=2.0, what="the robot stopped")
+    events = ctl.events(since)
+    [dropped] = [e["seq"] for e in events if e.get("event") == "fault" and e["on"]]
+    [stopped] = [e for e in events if e.get("event") == "watchdog"]
+    assert stopped["seq"] > dropped and stopped["silent_s"] < 0.55    # 1 / 2 Hz, one cycle late
+    halted = [e for e in events if e.get("event") == "halted"]
+    assert halted and not any(e.get("event") == "arrived" for e in events)
     t0 = time.monotonic()
     robot.close()
     assert time.monotonic() - t0 < 6.0
+
+
+def test_the_watchdog_is_fed_while_the_driver_holds_the_robot(ctl):
+    """Armed at connect (2 Hz in remote_control) and fed by the driver's own thread: idle for
+    many periods, the program keeps running and the next move is an ordinary move."""
+    since = ctl.last_event()
+    with UrRobot(host=HOST) as robot:
+        [armed] = [e for e in ctl.events(since) if e.get("event") == "set_watchdog"]
+        assert armed["min_frequency"] == 2.0 and armed["variable"] == "input_int_register_0"
+        time.sleep(2.0)                                     # four periods without a command
+        assert ctl.status()["script_running"]
+        start = robot.flange_pose()
+        robot.move_linear(moved(start, dx=5.0))
+        assert robot.flange_pose()[0, 3] == pytest.approx(start[0, 3] + 5.0, abs=1e-6)
+    assert not any(e.get("event") == "watchdog" for e in ctl.events(since))
+
+
+def test_watchdog_defaults_and_bounds():
+    assert UrRobot(host=HOST).watchdog_hz == 2.0
+    # the UR program goes on after the External Control node: no watchdog left armed for it
+    assert UrRobot(host=HOST, mode="external_control").watchdog_hz == 0.0
+    assert UrRobot(host=HOST, watchdog_hz=0).watchdog_hz == 0.0
+    with pytest.raises(ValueError, match="watchdog_hz"):
+        UrRobot(host=HOST, watchdog_hz=-1.0)
 
 
 def test_a_move_past_its_deadline_is_stopped(ctl):

@@ -1,6 +1,7 @@
 """The UR controller emulator against the real ur_rtde 1.6.5 client library (no wocfd driver)."""
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -221,6 +222,38 @@ def test_protective_stop_pauses_and_play_resumes_the_move(receive, control, emul
         d.disconnect()
     wait_for(lambda: receive.getActualTCPPose()[0] >= target[0] - 1e-12, what="the move done")
     assert receive.getRuntimeState() == 2
+
+
+def test_the_rtde_watchdog_stops_a_silent_program_and_its_move(receive, control, emulator):
+    """``setWatchdog`` is ur_rtde's ``rtde_set_watchdog("input_int_register_0", f, "stop")``:
+    fed (``kickWatchdog``), the program runs on; silent for more than 1/f, the controller stops
+    the program, and the move it was in."""
+    since = emulator.control.last_event()
+    assert control.setWatchdog(5.0)                    # 0.2 s
+    fed_until = time.monotonic() + 0.6
+    while time.monotonic() < fed_until:                # three periods, kicked at 50 Hz
+        assert control.kickWatchdog()
+        time.sleep(0.02)
+    assert control.isProgramRunning()
+    start = receive.getActualTCPPose()
+    target = list(start)
+    target[1] += 0.2
+    assert control.moveL(target, 0.02, 1.2, True)      # 10 s of robot time, 1 s of wall time
+    t0 = time.monotonic()                               # from here on nobody feeds it
+    wait_for(lambda: not emulator.control.status()["script_running"], timeout_s=2.0,
+             what="the watchdog stopped the program")
+    assert 0.15 < time.monotonic() - t0 < 0.6
+    events = emulator.control.events(since)
+    assert any(e.get("event") == "set_watchdog" and e["min_frequency"] == 5.0 for e in events)
+    assert any(e.get("event") == "watchdog" for e in events)
+    caught_up(receive, emulator)
+    stopped_at = receive.getActualTCPPose()[1]
+    assert start[1] < stopped_at < target[1] - 0.05     # halted early in the move
+    assert not emulator.control.status()["moving"]
+    control.reuploadScript()                           # a new program has no watchdog
+    wait_for(control.isProgramRunning)
+    time.sleep(0.4)
+    assert control.isProgramRunning()
 
 
 def test_fault_switches_from_the_command_line(emulator):

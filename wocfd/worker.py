@@ -453,6 +453,13 @@ class DeviceWorker:
         if job.verb == "VERIFY":
             # Search where the part was last measured, not where the config says it should be.
             spec = dataclasses.replace(spec, nominal_base_T_wobj=job.stored_base_T_wobj)
+        # A fault since the last health check (say a control program that the controller's
+        # watchdog stopped while the link was down) is a reconnect now, not a failed run later.
+        if not self.needs_connect():
+            self.health_check()
+        if self.needs_connect():
+            self.connect_missing()
+            self.report_devices()
         if self.needs_connect() or self.robot_error or self.camera_error:
             raise CommandError(ErrorCode.NOT_READY, "robot or camera not ready")
         if job.abort.is_set():

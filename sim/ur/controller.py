@@ -49,6 +49,7 @@ CMD_MOVEL = 3
 CMD_SET_TCP = 29
 CMD_STOPL = 33
 CMD_STOPJ = 34
+CMD_SET_WATCHDOG = 35
 CMD_GET_TCP_OFFSET = 40
 CMD_IS_POSE_WITHIN_SAFETY_LIMITS = 36
 CMD_IS_STEADY = 47
@@ -145,6 +146,16 @@ class _Script:
     async_started_due: bool = False
 
 
+@dataclass
+class _Watchdog:
+    """URScript ``rtde_set_watchdog(variable, min_frequency, "stop")``: a program that sees no
+    RTDE input update of ``variable`` for ``1 / min_frequency`` seconds is stopped."""
+
+    variable: str
+    period_s: float
+    last_update: float
+
+
 class UrController:
     """The emulated controller's state and behaviour; every method expects ``self.lock`` held
     unless it says otherwise. Sockets live in :class:`~.servers.UrEmulator`."""
@@ -165,6 +176,7 @@ class UrController:
         self.loaded_program: str | None = None
         self.playing_program: str | None = None   # a .urp playing (not our control script)
         self.script: _Script | None = None
+        self.watchdog: _Watchdog | None = None     # removed when the program stops
         self.motion: _Motion | None = None
         self.interrupted: _Motion | None = None    # halted by a protective stop, resumed on play
         self.robot_mode = ROBOT_MODE_RUNNING
@@ -221,8 +233,21 @@ class UrController:
     # one controller cycle
     def step(self, now: float) -> None:
         self._apply_faults(now)
+        self._check_watchdog(now)
         self._advance_motion(now)
         self._script_cycle(now)
+
+    def _check_watchdog(self, now: float) -> None:
+        w = self.watchdog
+        if w is None or self.runtime != PLAYING or now - w.last_update <= w.period_s:
+            return
+        self.record(port="controller", event="watchdog", variable=w.variable,
+                    silent_s=round(now - w.last_update, 4))
+        self.popup(f"RTDE watchdog: no update of {w.variable} for "
+                   f"{now - w.last_update:.2f} s; program stopped")
+        self._halt(now)
+        self.interrupted = None
+        self._end_program("RTDE watchdog")
 
     def _apply_faults(self, now: float) -> None:
         for name in ("emergency_stop", "protective_stop", "program_stopped"):
@@ -355,6 +380,7 @@ class UrController:
         self._halt(now)
         self.interrupted = None
         self.script = None
+        self.watchdog = None                 # a new program: the old one's watchdogs are gone
         self.playing_program = None
         if _RTDE_SCRIPT_MARK in text:
             self.script = _Script(source, int_offset, float_offset)
@@ -419,6 +445,7 @@ class UrController:
                 self.runtime != STOPPED:
             self.record(port="controller", event="program_ended", reason=reason)
         self.script = None
+        self.watchdog = None
         self.playing_program = None
         self.external_control_pending = False
         self.runtime = STOPPED
@@ -507,6 +534,17 @@ class UrController:
             if asynchronous:
                 self._write_async(0)
                 self._write_async(-1)
+        elif cmd == CMD_SET_WATCHDOG:
+            # ur_rtde's script: rtde_set_watchdog("input_int_register_<offset>", f, "stop")
+            frequency = self.in_double[foff]
+            variable = f"input_int_register_{ioff}"
+            self.record(port="script", event="set_watchdog", variable=variable,
+                        min_frequency=frequency)
+            if frequency <= 0.0:
+                self.popup(f"rtde_set_watchdog: min_frequency {frequency} must be positive")
+                self._end_program("runtime error")
+                return
+            self.watchdog = _Watchdog(variable, 1.0 / frequency, now)
         elif cmd == CMD_IS_POSE_WITHIN_SAFETY_LIMITS:
             # "reachable and within the safety limits": the world plans the move to it
             target = self._pose_registers(0) @ geometry.invert(self.flange_T_tcp)
@@ -612,6 +650,8 @@ class UrController:
         return lambda sample: sample.get(name, zero)
 
     def write_inputs(self, names: list[str], values: list[Any]) -> None:
+        if self.watchdog is not None and self.watchdog.variable in names:
+            self.watchdog.last_update = self.wall()
         for name, value in zip(names, values):
             if name.startswith("input_int_register_"):
                 self.in_int[int(name.rsplit("_", 1)[1])] = int(value)
