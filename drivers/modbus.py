@@ -653,7 +653,8 @@ class ModbusRobot(Robot):
                                           "off; close and connect again)")
             try:
                 rr = getattr(self._client, method)(*args, device_id=self.device_id, **kwargs)
-            except ConnectionException as err:
+            except (ConnectionException, OSError) as err:
+                # pymodbus lets a socket error through now and then (a reset while it sends)
                 self._connection_failed()
                 raise ConnectionLostError(f"{self.where}: {what}: connection lost or refused "
                                           f"({err})") from err

@@ -598,8 +598,10 @@ class UrRobot(Robot):
             try:
                 st, ts = self._require_live_sample(self.lost_after_s)
             except ConnectionLostError as err:
-                raise ConnectionLostError(f"{err} during a move; the robot may still be "
-                                          "moving") from None
+                after = (f"the controller's RTDE watchdog stops it within "
+                         f"{1.0 / self.watchdog_hz:.1f} s" if self.watchdog_hz > 0 else
+                         "the robot may still be moving")
+                raise ConnectionLostError(f"{err} during a move; {after}") from None
             except RobotFaultError as err:
                 hint = ""
                 if self._last_state is not None and \

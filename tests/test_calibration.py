@@ -178,6 +178,32 @@ def test_abort_stops_between_moves():
     assert rec.transitions[-1] == ("CAMERA_ORIENTATION", "ABORTED")
 
 
+@pytest.mark.parametrize("error", [ConnectionResetError("reset by peer"),
+                                   RuntimeError("a library's own error")])
+def test_any_failure_in_a_run_stops_the_robot(error):
+    """Not only wocfd's own errors: a library's exception that escapes a plugin (a socket
+    error) or a bug still sends a stop before it propagates."""
+    scene = random_scenes.random_scene(3)
+    world, robot, camera = cell(scene)
+    stops = []
+    real_stop = robot.stop
+
+    def stop():
+        stops.append(world.moves)
+        real_stop()
+    robot.stop = stop
+
+    class FailOnMoveFour(Recorder):
+        def on_move(self, commanded, reached, duration_s):
+            super().on_move(commanded, reached, duration_s)
+            if len(self.moves) == 4:
+                raise error
+
+    with pytest.raises(type(error)):
+        calibrate(robot, camera, scene.work_object_spec(), observer=FailOnMoveFour())
+    assert stops == [4]
+
+
 def test_a_lost_feature_fails_the_step_with_the_reason():
     scene = random_scenes.random_scene(3)
     world, robot, camera = cell(scene)

@@ -282,6 +282,21 @@ def test_connection_dropped_by_controller(robot, emulator):
     robot.flange_pose()
 
 
+def test_a_socket_error_through_pymodbus_is_a_lost_connection(robot, emulator):
+    """pymodbus lets a reset during its send through as a plain OSError now and then (seen in
+    the fault matrix); the driver names it a lost connection, and the next request reconnects."""
+    client = robot._client
+    real = client.read_holding_registers
+
+    def reset(*args, **kwargs):
+        client.read_holding_registers = real
+        raise ConnectionResetError(104, "Connection reset by peer")
+    client.read_holding_registers = reset
+    with pytest.raises(ConnectionLostError, match="reset by peer"):
+        robot.flange_pose()
+    robot.flange_pose()
+
+
 @pytest.mark.parametrize("target_of", [
     lambda here: offset(here, dz=2000.0),     # outside the envelope
     lambda here: offset(here, dx=360.0),      # a step beyond the maximum (350 mm)

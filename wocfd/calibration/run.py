@@ -97,6 +97,9 @@ class RunBase:
             failure.code = err.code if err.code is not ErrorCode.INTERNAL else failure.code
             self.machine.fire(CalEvent.FAIL, str(failure))
             raise failure from err
+        except BaseException:
+            self._safe_stop()    # whatever went wrong (a library's own error, a bug): stop first
+            raise
         finally:
             self.stats.compute_time_s = max(0.0, time.perf_counter() - wall0 - self._io_wall)
         result = self.result
@@ -128,7 +131,7 @@ class RunBase:
     def _safe_stop(self) -> None:
         try:
             self.robot.stop()
-        except WocfdError as err:
+        except Exception as err:  # noqa: BLE001 (the run's own failure is the one to report)
             log.warning("could not stop the robot: %s", err)
 
     def _on_transition(self, old: CalState, new: CalState, event: CalEvent, reason: str) -> None:
