@@ -65,8 +65,8 @@ _RUNTIME_ERROR_HINT = ("; with no safety stop this is usually a runtime error on
 REFUSAL_SETTLE_S = 0.2
 
 #: the RTDE watchdog's frequency in remote_control (Hz): a silent PC stops the program after
-#: 0.5 s; the driver kicks it KICKS_PER_PERIOD times per period. (ur_rtde's interfaces hold
-#: the GIL in their constructors, 0.2 s measured; every thread of the worker waits meanwhile.)
+#: 0.5 s; the driver kicks it KICKS_PER_PERIOD times per period. Not faster: ur_rtde's
+#: constructors hold the GIL (0.2 s measured), and every thread of the worker waits meanwhile.
 DEFAULT_WATCHDOG_HZ = 2.0
 MAX_WATCHDOG_HZ = 50.0
 KICKS_PER_PERIOD = 5
@@ -243,7 +243,7 @@ class UrRobot(Robot):
         calibration can choose another view instead of the robot halting its program
     :param watchdog_hz: the control script's RTDE watchdog (``setWatchdog``): the controller
         stops the program when it hears nothing from this PC for 1 / watchdog_hz s; the driver
-        feeds it 5 times as often. 0 = off. Default: 4 in remote_control; off in
+        feeds it 5 times as often. 0 = off. Default: 2 in remote_control; off in
         external_control, where the UR program goes on after the node and a watchdog left armed
         could stop it (``docs/ur.md``)
     """
@@ -344,7 +344,7 @@ class UrRobot(Robot):
         log.info("UR %s connected (%s), TCP offset %s", self.host, self.mode,
                  np.round(pose_to_ur(self._flange_T_tcp), 6).tolist())
 
-    def _command(self, fn: Callable[..., Any], *args: Any, timeout_s: float | None = None) -> Any:
+    def _command(self, fn: Callable[..., Any], *args: Any) -> Any:
         """A control-interface call, bounded in time and never at once with a watchdog kick."""
         lock = self._command_lock
 
@@ -352,7 +352,7 @@ class UrRobot(Robot):
         def locked(*a: Any) -> Any:
             with lock:
                 return fn(*a)
-        return self._caller.call(timeout_s or self.command_timeout_s, locked, *args)
+        return self._caller.call(self.command_timeout_s, locked, *args)
 
     def _arm_watchdog(self) -> None:
         """``setWatchdog`` in the control script, then a thread that kicks it while connected.

@@ -307,42 +307,64 @@ def test_event_streams_and_waiting_live_view_requests_are_bounded(cell):
     from wocfd.web.app import MAX_EVENT_STREAMS, MAX_FRAME_WAITERS
     _, web = cell
 
-    def hold(path: str, count: int) -> list:
-        held = []
-        for _ in range(count):
-            conn = http.client.HTTPConnection("127.0.0.1", web.port, timeout=10)
-            conn.request("GET", path)
-            held.append(conn)
-        return held
+    def connect():
+        return http.client.HTTPConnection("127.0.0.1", web.port, timeout=10)
 
-    def answer_once_full(path: str) -> dict:
+    def error_of(status, body) -> dict:
+        return {"status": status, **json.loads(body or b"{}").get("error", {})}
+
+    # event streams: open one after another until one is refused (earlier tests' streams may
+    # still hold a place for up to a second)
+    held, refused = [], None
+    try:
+        for _ in range(MAX_EVENT_STREAMS + 1):
+            conn = connect()
+            conn.request("GET", "/api/v1/events")
+            response = conn.getresponse()
+            if response.status != 200:
+                refused = error_of(response.status, response.read())
+                conn.close()
+                break
+            held.append(conn)
+        assert refused is not None and len(held) <= MAX_EVENT_STREAMS
+        assert refused["status"] == 503 and str(MAX_EVENT_STREAMS) in refused["text"]
+        assert web.get("/api/v1/status")["state"]  # the rest of the page still answers
+    finally:
+        for conn in held:
+            conn.close()
+
+    # live-view requests waiting for a frame that does not come (each waits up to 3 s)
+    held = []
+    try:
+        for _ in range(MAX_FRAME_WAITERS):
+            conn = connect()
+            conn.request("GET", "/api/v1/camera/frame?after=999999999")
+            held.append(conn)
         deadline = time.monotonic() + 2.0  # the held requests reach the handler in turn
         while True:
-            status, _, body = web.request("GET", path)
-            if status != 200 or time.monotonic() > deadline:
-                return {"status": status, **json.loads(body or b"{}").get("error", {})}
-            time.sleep(0.05)
+            refused = error_of(*web.request("GET", "/api/v1/camera/frame?after=999999999")[::2])
+            if refused["status"] != 200 or time.monotonic() > deadline:
+                break
+        assert refused["status"] == 503 and str(MAX_FRAME_WAITERS) in refused["text"]
+    finally:
+        for conn in held:
+            conn.close()
 
-    for path, cap in (("/api/v1/events", MAX_EVENT_STREAMS),
-                      ("/api/v1/camera/frame?after=999999999", MAX_FRAME_WAITERS)):
-        held = hold(path, cap)
-        try:
-            if path.endswith("events"):
-                for conn in held:  # every stream is open once its first event arrived
-                    assert conn.getresponse().status == 200
-                refused = web.request("GET", path)
-                refused = {"status": refused[0], **json.loads(refused[2])["error"]}
-            else:
-                refused = answer_once_full(path)
-            assert refused["status"] == 503, (path, refused)
-            assert str(cap) in refused["text"]
-            assert web.get("/api/v1/status")["state"]  # the rest of the page still answers
-        finally:
-            for conn in held:
-                conn.close()
+    # both kinds of places come free again
     deadline = time.monotonic() + 10.0
     while web.request("GET", "/api/v1/camera/frame?after=0")[0] == 503:
         assert time.monotonic() < deadline, "the live view's places were not freed"
+        time.sleep(0.2)
+    deadline = time.monotonic() + 10.0
+    while True:
+        conn = connect()
+        try:
+            conn.request("GET", "/api/v1/events")
+            if conn.getresponse().status == 200:
+                break
+        finally:
+            conn.close()
+        assert time.monotonic() < deadline, "the event streams' places were not freed"
         time.sleep(0.2)
 
 

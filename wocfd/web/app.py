@@ -395,6 +395,8 @@ class WebFace:
                     await asyncio.wait_for(asyncio.shield(self._status_tick), 1.0)
                 except TimeoutError:
                     pass
+                if request.transport is None or request.transport.is_closing():
+                    break       # the page went away: free its place now, not at the next write
         except (ConnectionError, asyncio.CancelledError):
             pass
         finally:
