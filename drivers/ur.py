@@ -162,14 +162,32 @@ def _stop_program(dash: Any) -> None:
     dash.stop()
 
 
-def _disconnect_and_release(holder: list) -> None:
-    """Disconnect the ur_rtde interface in ``holder`` and drop the last reference to it here.
-    Its destructor sleeps 0.5 s *holding the GIL* (measured: every thread of the process stops);
-    run at a random later moment, from the garbage collector or a thread's end, it would starve
-    the next connection's watchdog kicker. Here it runs while nothing is armed."""
-    iface = holder.pop()
-    iface.disconnect()
-    del iface
+def _disconnect_and_release(ifaces: list, timeout_s: float) -> None:
+    """Disconnect the ur_rtde interfaces in ``ifaces`` at once, then drop them here.
+
+    ``disconnect()`` sleeps 0.5 s (without the GIL), so they run side by side, each on a thread
+    of its own and bounded (a wedged one is left behind). A destructor then sleeps another 0.5 s
+    *holding the GIL*, which stops every thread of the process; run at a random later moment,
+    from the garbage collector or a thread's end, it would starve the next connection's
+    watchdog kicker. Here it runs on those threads as they end (a thread drops its arguments
+    then), before this returns, while nothing is armed."""
+    threads = [threading.Thread(target=_quiet_disconnect, args=(iface,), daemon=True,
+                                name="ur-disconnect") for iface in ifaces]
+    ifaces.clear()
+    for t in threads:
+        t.start()
+    deadline = time.monotonic() + timeout_s
+    for t in threads:
+        t.join(max(0.0, deadline - time.monotonic()))
+        if t.is_alive():
+            log.warning("UR: a disconnect did not return within %.1f s", timeout_s)
+
+
+def _quiet_disconnect(iface: Any) -> None:
+    try:
+        iface.disconnect()
+    except Exception as err:  # noqa: BLE001 (nothing more to do with a dead interface)
+        log.warning("UR: disconnect: %s", err)
 
 
 # --- bounded calls ---------------------------------------------------------------------------
@@ -445,8 +463,8 @@ class UrRobot(Robot):
             elif not control.isProgramRunning():
                 raise RobotFaultError(f"UR {self.host}: the control script did not start")
         except BaseException:
-            holder, control = [control], None
-            _BoundedCaller(f"UR {self.host}").call(3.0, _disconnect_and_release, holder)
+            ifaces, control = [control], None
+            _disconnect_and_release(ifaces, 2.0)
             raise
         return control
 
@@ -474,6 +492,9 @@ class UrRobot(Robot):
         try:
             if self._live():
                 self._release()
+            else:
+                log.warning("UR %s: not live at close: the control script is left as it is",
+                            self.host)
         except Exception as err:  # noqa: BLE001 (letting go must not keep the connection open)
             log.warning("UR %s: handing the robot back failed: %s", self.host, err)
         finally:
@@ -481,7 +502,10 @@ class UrRobot(Robot):
 
     def _release(self) -> None:
         """End the control script; in remote_control, play the hand-back program."""
-        self._command(self._control.stopScript)
+        # (in external_control the UR program plays on after the node: ur_rtde reports False)
+        if not self._command(self._control.stopScript) and self.mode == "remote_control":
+            log.warning("UR %s: the controller did not confirm the end of the control script",
+                        self.host)
         if self.mode == "remote_control" and self.handback_program:
             program = self.handback_program
 
@@ -497,16 +521,9 @@ class UrRobot(Robot):
         if self._kicker is not None:
             self._kicker.join(1.0)      # it holds the control interface until it ends
             self._kicker = None
-        holders = [[self._control], [self._receive]]
+        ifaces = [i for i in (self._control, self._receive) if i is not None]
         self._control = self._receive = None
-        for holder in holders:
-            if holder[0] is None:
-                continue
-            try:
-                # its own thread: a wedged earlier call must not stop the disconnect
-                _BoundedCaller(f"UR {self.host}").call(3.0, _disconnect_and_release, holder)
-            except Exception as err:  # noqa: BLE001 (nothing more to do with a dead interface)
-                log.warning("UR %s: disconnect: %s", self.host, err)
+        _disconnect_and_release(ifaces, 2.0)
         self._caller = _BoundedCaller(f"UR {self.host}")
         self._command_lock = threading.Lock()   # an abandoned call may still hold the old one
 

@@ -52,8 +52,13 @@ class UrTarget(ContractTarget):
         self.control.reset()
 
     def received(self):
+        """What the controller got that could move it: commands through the RTDE registers
+        and anything on the script and dashboard ports. Not every RTDE package: the driver
+        feeds the control script's watchdog with packages that carry no command (``i0 = 0``)
+        all the time, and a stale state must not stop them (docs/ur.md)."""
         st = self.control.status()
-        return st["received"], st["commands_received"]
+        other = {port: n for port, n in st["received"].items() if port != "rtde"}
+        return other, st["commands_received"]
 
     def controller_pose(self):
         return np.array(self.control.status()["base_T_flange"])
