@@ -502,10 +502,7 @@ class UrRobot(Robot):
 
     def _release(self) -> None:
         """End the control script; in remote_control, play the hand-back program."""
-        # (in external_control the UR program plays on after the node: ur_rtde reports False)
-        if not self._command(self._control.stopScript) and self.mode == "remote_control":
-            log.warning("UR %s: the controller did not confirm the end of the control script",
-                        self.host)
+        self._command(self._control.stopScript)     # ur_rtde returns nothing to check
         if self.mode == "remote_control" and self.handback_program:
             program = self.handback_program
 
