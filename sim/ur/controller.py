@@ -170,6 +170,11 @@ class UrController:
         self.out_int = [0] * 48
         self.out_double = [0.0] * 48
         self.in_values: dict[str, Any] = {}
+        # command-register values not yet seen by a script cycle: a real controller samples its
+        # inputs once per cycle, so two packages a few ms apart are two cycles; this process's
+        # ticks can be late, and a value overwritten before a tick would be lost (a stopScript's
+        # 255 followed at once by ur_rtde's clear)
+        self.pending_cmds: deque[int] = deque()
         self.flange_T_tcp = geometry.pose_from_xyz_rotvec(
             np.asarray(options.tcp_offset[:3]) * 1000.0, options.tcp_offset[3:])
         self.runtime = STOPPED
@@ -382,6 +387,7 @@ class UrController:
         self.script = None
         self.watchdog = None                 # a new program: the old one's watchdogs are gone
         self.playing_program = None
+        self.pending_cmds.clear()
         if _RTDE_SCRIPT_MARK in text:
             self.script = _Script(source, int_offset, float_offset)
             self._write_async(-1)            # reset_async_progress()
@@ -486,6 +492,8 @@ class UrController:
         self._flush_async_started()
         if s.waiting:
             return
+        if self.pending_cmds:
+            self.in_int[s.int_offset] = self.pending_cmds.popleft()
         cmd = self.in_int[s.int_offset]
         if cmd in REALTIME_COMMANDS:
             self._process(cmd, now)
@@ -652,8 +660,15 @@ class UrController:
     def write_inputs(self, names: list[str], values: list[Any]) -> None:
         if self.watchdog is not None and self.watchdog.variable in names:
             self.watchdog.last_update = self.wall()
+        command = (f"input_int_register_{self.script.int_offset}"
+                   if self.script is not None else None)
         for name, value in zip(names, values):
-            if name.startswith("input_int_register_"):
+            if name == command:
+                last = self.pending_cmds[-1] if self.pending_cmds else \
+                    self.in_int[self.script.int_offset]
+                if int(value) != last:
+                    self.pending_cmds.append(int(value))
+            elif name.startswith("input_int_register_"):
                 self.in_int[int(name.rsplit("_", 1)[1])] = int(value)
             elif name.startswith("input_double_register_"):
                 self.in_double[int(name.rsplit("_", 1)[1])] = float(value)
